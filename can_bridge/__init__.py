@@ -1,0 +1,1 @@
+"""The wire: CAN frames between the controller and the (stand-in) hardware."""

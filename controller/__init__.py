@@ -1,0 +1,1 @@
+"""Pure computation: optimal control problems, backward sweeps, HIL-OC and its baselines."""

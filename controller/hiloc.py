@@ -1,0 +1,207 @@
+"""Algorithm 2 (HIL-OC) as its two halves, and the iteration over trials.
+
+- `offline_sweep`: along the *measured* trajectory of the last accepted trial, the
+  model's derivatives and the decoupled sweep (19)-(20) with the previous update du^{i-1}
+  (see controller.sweep for the discrete-time derivation).
+- `OnlineStep`: per sample j, from the measured x_j, the box QP (21) for du_j and
+  u_j = u_j^{i-1} + du_j (22). Everything but dx, one 3x6 (m x n) product and the QP is
+  precomputed, so the step is a few microseconds.
+
+The iteration (`HILOC`) decides over trials. Alpha policy: the first trial after u^0
+uses alpha = 1. A trial whose measured cost does not decrease is rejected: the reference
+stays, alpha halves and the sweep is reused (no new sweep, only a new alpha). After an
+accepted trial alpha recovers: alpha <- min(1, grow * alpha) (grow = 2 by default), so
+one good trial undoes one halving; with the exact model near the optimum this returns
+to the full step alpha = 1. It stops when Algorithm 2's test holds (|dI| <= eps_I and
+sum_k ||du_k|| <= eps_u, on an accepted trial), when alpha falls below alpha_min
+(Theorem 2's alpha* = 0: the model cannot improve the plant any further), or when the
+trial budget is spent.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, asdict
+import math
+
+import numpy as np
+
+from controller.boxqp import BoxQP
+from controller.sweep import Linearization, SweepData
+
+
+def offline_sweep(problem, model, X: np.ndarray, U: np.ndarray, dU: np.ndarray,
+                  hessian: str = "ddp") -> SweepData:
+    """Sweep data along the measured (X, U) with the previous update dU."""
+    dU = np.asarray(dU, float)
+    if dU.shape != (problem.N, problem.m):
+        raise ValueError(f"previous update: expected shape ({problem.N}, {problem.m}), got {dU.shape}")
+    return Linearization(problem, model, X, U, hessian).decoupled(dU)
+
+
+class OnlineStep:
+    """u_j = policy(j, x_j) for one trial: QP (21) around the reference (X, U)."""
+
+    def __init__(self, problem, sweep: SweepData, X: np.ndarray, U: np.ndarray, alpha: float):
+        if not 0.0 <= alpha <= 1.0:
+            raise ValueError(f"alpha: expected a value in [0, 1], got {alpha}")
+        self.N = problem.N
+        self.alpha = alpha
+        self.xref = np.ascontiguousarray(X[:-1])
+        self.uref = np.ascontiguousarray(U)
+        self.H = np.ascontiguousarray(sweep.H)
+        self.aK = np.ascontiguousarray(alpha * sweep.K)
+        self.ah = np.ascontiguousarray(alpha * sweep.h)
+        self.lb = np.ascontiguousarray(problem.lo - U)
+        self.ub = np.ascontiguousarray(problem.hi - U)
+        self.dU = np.zeros_like(self.uref)   # the updates applied, for the next sweep and the log
+        self.qp = BoxQP(U.shape[1])
+
+    def __call__(self, j: int, x: np.ndarray) -> np.ndarray:
+        if not 0 <= j < self.N:
+            raise ValueError(f"time step: expected 0 <= j < {self.N}, got {j}")
+        dx = x - self.xref[j]
+        s = dx @ dx
+        if not s < math.inf:  # NaN or infinity in the measured state (one cheap test)
+            raise ValueError(f"measured state at step {j}: expected finite values, got {x}")
+        du = self.qp.solve(self.H[j], self.aK[j] @ dx + self.ah[j], self.lb[j], self.ub[j])
+        self.dU[j] = du
+        return self.uref[j] + du
+
+
+class OpenLoop:
+    """u_j = U[j]: the first trial of Algorithm 2 (u^0) and the FF baseline."""
+
+    def __init__(self, U: np.ndarray):
+        self.U = np.ascontiguousarray(U, dtype=float)
+        self.N = len(self.U)
+
+    def __call__(self, j: int, x: np.ndarray) -> np.ndarray:
+        if not 0 <= j < self.N:
+            raise ValueError(f"time step: expected 0 <= j < {self.N}, got {j}")
+        return self.U[j]
+
+
+@dataclass
+class TrialOutcome:
+    trial: int            # 0 is the initial trial with u^0
+    cost: float
+    alpha: float          # alpha of the online QP (0 for the initial trial)
+    accepted: bool
+    du_sum: float         # sum_k ||du_k|| applied in this trial
+    cost_change: float    # cost - cost of the reference it was measured against
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class HILOCSettings:
+    hessian: str = "ddp"
+    alpha0: float = 1.0
+    alpha_grow: float = 2.0
+    alpha_min: float = 1.0 / 1024
+    eps_I: float = 1e-9     # relative to the reference cost
+    eps_u: float = 1e-6     # on sum_k ||du_k||, in control units
+    max_trials: int = 50    # trials in all, the initial one included
+
+    def __post_init__(self):
+        if not 0 < self.alpha0 <= 1:
+            raise ValueError(f"alpha0: expected a value in (0, 1], got {self.alpha0}")
+        if self.alpha_grow < 1:
+            raise ValueError(f"alpha_grow: expected >= 1, got {self.alpha_grow}")
+        if not 0 < self.alpha_min <= self.alpha0:
+            raise ValueError(f"alpha_min: expected a value in (0, alpha0], got {self.alpha_min}")
+        if self.max_trials < 1:
+            raise ValueError(f"max_trials: expected >= 1, got {self.max_trials}")
+
+
+class HILOC:
+    """Algorithm 2 over trials. Use: while not done: policy = next_policy(); run a trial
+    with it on the plant; finish_trial(X, U) with the measured states and applied controls.
+    """
+
+    name = "HIL-OC"
+
+    def __init__(self, problem, model, U0: np.ndarray | None = None,
+                 settings: HILOCSettings | None = None):
+        self.problem = problem
+        self.model = model
+        self.settings = settings or HILOCSettings()
+        U0 = np.zeros((problem.N, problem.m)) if U0 is None else np.asarray(U0, float)
+        if U0.shape != (problem.N, problem.m):
+            raise ValueError(f"U0: expected shape ({problem.N}, {problem.m}), got {U0.shape}")
+        if np.any(U0 < problem.lo) or np.any(U0 > problem.hi):
+            raise ValueError("U0: expected a feasible control (inside the box)")
+        self.U0 = U0
+        self.alpha = self.settings.alpha0
+        self.X_ref: np.ndarray | None = None
+        self.U_ref: np.ndarray | None = None
+        self.cost_ref = math.inf
+        self.dU_prev = np.zeros_like(U0)
+        self.sweep: SweepData | None = None
+        self.outcomes: list[TrialOutcome] = []
+        self.done = False
+        self.reason = ""
+        self._policy = None
+
+    @property
+    def trial(self) -> int:
+        return len(self.outcomes)
+
+    def next_policy(self):
+        """The policy for the next trial; runs the offline sweep when the reference changed."""
+        if self.done:
+            raise RuntimeError(f"HIL-OC has finished ({self.reason})")
+        if self.X_ref is None:
+            self._policy = OpenLoop(self.U0)
+            return self._policy
+        if self.sweep is None:
+            self.sweep = offline_sweep(self.problem, self.model, self.X_ref, self.U_ref,
+                                       self.dU_prev, self.settings.hessian)
+        self._policy = OnlineStep(self.problem, self.sweep, self.X_ref, self.U_ref, self.alpha)
+        return self._policy
+
+    def finish_trial(self, X: np.ndarray, U: np.ndarray, cost: float | None = None) -> TrialOutcome:
+        """Record the trial just run: measured states X (N+1, n), applied controls U (N, m)."""
+        X, U = self.problem.check_trajectory(X, U, "measured trial")
+        cost = self.problem.cost(X, U) if cost is None else float(cost)
+        s = self.settings
+        if self.X_ref is None:
+            out = TrialOutcome(0, cost, 0.0, True, 0.0, 0.0)
+            self._accept(X, U, cost, np.zeros_like(U))
+            self.outcomes.append(out)
+            self._check_budget()
+            return out
+        dU = U - self.U_ref
+        du_sum = float(np.linalg.norm(dU, axis=1).sum())
+        change = cost - self.cost_ref
+        accepted = change < 0
+        out = TrialOutcome(self.trial, cost, self.alpha, accepted, du_sum, change)
+        self.outcomes.append(out)
+        if accepted:
+            converged = abs(change) <= s.eps_I * abs(self.cost_ref) and du_sum <= s.eps_u
+            self._accept(X, U, cost, dU)
+            self.alpha = min(1.0, self.alpha * s.alpha_grow)
+            if converged:
+                self._finish("converged")
+        else:
+            self.alpha *= 0.5
+            if self.alpha < s.alpha_min:
+                self._finish("alpha below its floor: no further decrease with this model")
+        self._check_budget()
+        return out
+
+    def _accept(self, X, U, cost, dU):
+        self.X_ref, self.U_ref, self.cost_ref, self.dU_prev = X.copy(), U.copy(), cost, dU
+        self.sweep = None
+
+    def _check_budget(self):
+        if not self.done and self.trial >= self.settings.max_trials:
+            self._finish("trial budget spent")
+
+    def _finish(self, reason: str):
+        self.done, self.reason = True, reason
+
+    @property
+    def best(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """The reference: the best accepted trial (X, U, cost)."""
+        return self.X_ref, self.U_ref, self.cost_ref

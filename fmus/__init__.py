@@ -1,0 +1,1 @@
+"""Built FMUs (git-ignored build products), the step that builds them, and the runtime wrapper."""

@@ -1,0 +1,1 @@
+"""Orchestration and the user's doors: configuration, sessions, logs, the CLI."""

@@ -1,0 +1,1 @@
+"""What the arm is: parameters, the controller's model, linear test plants."""
