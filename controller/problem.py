@@ -197,6 +197,7 @@ class ArmReachProblem(OCP):
     R: np.ndarray = None          # (3, 3) torque weight
     kinematics: ArmModel = field(default=None, repr=False)
     lift: float = 0.2             # |B - A| along y [m]
+    gauss_newton: bool = True     # l_xx without the kinematic second-derivative term
 
     def __post_init__(self):
         super().__post_init__()
@@ -243,13 +244,14 @@ class ArmReachProblem(OCP):
         q = X[:, :3]
         e = self.error(X, k0)
         J = self.kinematics.ee_jac(q)            # (N, 2, 3)
-        Hs = self.kinematics.ee_hess(q)          # (N, 2, 3, 3)
         Qe = e @ self.Q                          # (N, 2)
         lx = np.zeros((N, 6))
         lx[:, :3] = 2 * dt * np.einsum("ki,kij->kj", Qe, J)
         lxx = np.zeros((N, 6, 6))
-        lxx[:, :3, :3] = 2 * dt * (np.einsum("kia,ij,kjb->kab", J, self.Q, J)
-                                   + np.einsum("ki,kiab->kab", Qe, Hs))
+        lxx[:, :3, :3] = 2 * dt * np.einsum("kia,ij,kjb->kab", J, self.Q, J)
+        if not self.gauss_newton:
+            Hs = self.kinematics.ee_hess(q)      # (N, 2, 3, 3)
+            lxx[:, :3, :3] += 2 * dt * np.einsum("ki,kiab->kab", Qe, Hs)
         return StageDerivs(
             lx=lx,
             lu=2 * dt * U @ self.R,
