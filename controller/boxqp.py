@@ -53,6 +53,11 @@ def make_pd(H: np.ndarray) -> np.ndarray:
     H = 0.5 * (H + np.swapaxes(H, -1, -2))
     if H.ndim == 2:
         return modified_cholesky(H)
+    try:
+        np.linalg.cholesky(H)  # the common case: all PD, one cheap batched test
+        return H
+    except np.linalg.LinAlgError:
+        pass
     bad = np.linalg.eigvalsh(H).min(axis=-1) <= 0
     for k in np.flatnonzero(bad.reshape(-1)):
         idx = np.unravel_index(k, bad.shape)

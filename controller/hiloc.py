@@ -9,10 +9,16 @@
 
 The iteration (`HILOC`) decides over trials. Alpha policy: the first trial after u^0
 uses alpha = 1. A trial whose measured cost does not decrease is rejected: the reference
-stays, alpha halves and the sweep is reused (no new sweep, only a new alpha). After an
-accepted trial alpha recovers: alpha <- min(1, grow * alpha) (grow = 2 by default), so
-one good trial undoes one halving; with the exact model near the optimum this returns
-to the full step alpha = 1. It stops when Algorithm 2's test holds (|dI| <= eps_I and
+stays and alpha halves; the sweep is reused, except that its coupling term (20) with the
+previous update du^{i-1} is dropped (`reset_coupling`, one extra offline sweep, no extra
+trial). That term extrapolates the last update; once a step has failed, the
+extrapolation is what misleads, and without it h is the model's gradient, a descent
+direction for small alpha when the model is exact (Theorem 1). Measured on the Section V
+cLQR, this halves the trials at small s and turns stalls at alpha_min into convergence.
+After an accepted trial alpha recovers by `alpha_grow` after `alpha_patience` accepted
+trials in a row; the default grow = 1 keeps the last good alpha, because on both
+benchmark problems every regrowth bought a rejected trial later (`hil bench lqr` reports
+the trial counts). It stops when Algorithm 2's test holds (|dI| <= eps_I |I| and
 sum_k ||du_k|| <= eps_u, on an accepted trial), when alpha falls below alpha_min
 (Theorem 2's alpha* = 0: the model cannot improve the plant any further), or when the
 trial budget is spent.
@@ -97,11 +103,13 @@ class TrialOutcome:
 class HILOCSettings:
     hessian: str = "ddp"
     alpha0: float = 1.0
-    alpha_grow: float = 2.0
+    alpha_grow: float = 1.0
+    alpha_patience: int = 1   # accepted trials in a row before alpha grows
     alpha_min: float = 1.0 / 1024
     eps_I: float = 1e-9     # relative to the reference cost
     eps_u: float = 1e-6     # on sum_k ||du_k||, in control units
     max_trials: int = 50    # trials in all, the initial one included
+    reset_coupling: bool = True   # on a rejection, drop du^{i-1} from the reused sweep
 
     def __post_init__(self):
         if not 0 < self.alpha0 <= 1:
@@ -137,11 +145,13 @@ class HILOC:
         self.U_ref: np.ndarray | None = None
         self.cost_ref = math.inf
         self.dU_prev = np.zeros_like(U0)
+        self.lin: Linearization | None = None   # derivatives and P along the reference
         self.sweep: SweepData | None = None
         self.outcomes: list[TrialOutcome] = []
         self.done = False
         self.reason = ""
         self._policy = None
+        self._streak = 0
 
     @property
     def trial(self) -> int:
@@ -154,9 +164,11 @@ class HILOC:
         if self.X_ref is None:
             self._policy = OpenLoop(self.U0)
             return self._policy
+        if self.lin is None:
+            self.lin = Linearization(self.problem, self.model, self.X_ref, self.U_ref,
+                                     self.settings.hessian)
         if self.sweep is None:
-            self.sweep = offline_sweep(self.problem, self.model, self.X_ref, self.U_ref,
-                                       self.dU_prev, self.settings.hessian)
+            self.sweep = self.lin.decoupled(self.dU_prev)
         self._policy = OnlineStep(self.problem, self.sweep, self.X_ref, self.U_ref, self.alpha)
         return self._policy
 
@@ -180,11 +192,18 @@ class HILOC:
         if accepted:
             converged = abs(change) <= s.eps_I * abs(self.cost_ref) and du_sum <= s.eps_u
             self._accept(X, U, cost, dU)
-            self.alpha = min(1.0, self.alpha * s.alpha_grow)
+            self._streak += 1
+            if self._streak >= s.alpha_patience:
+                self.alpha = min(1.0, self.alpha * s.alpha_grow)
+                self._streak = 0
             if converged:
                 self._finish("converged")
         else:
             self.alpha *= 0.5
+            self._streak = 0
+            if s.reset_coupling and np.any(self.dU_prev):
+                self.dU_prev = np.zeros_like(self.dU_prev)
+                self.sweep = None
             if self.alpha < s.alpha_min:
                 self._finish("alpha below its floor: no further decrease with this model")
         self._check_budget()
@@ -192,7 +211,7 @@ class HILOC:
 
     def _accept(self, X, U, cost, dU):
         self.X_ref, self.U_ref, self.cost_ref, self.dU_prev = X.copy(), U.copy(), cost, dU
-        self.sweep = None
+        self.lin = self.sweep = None
 
     def _check_budget(self):
         if not self.done and self.trial >= self.settings.max_trials:

@@ -246,9 +246,9 @@ class ArmReachProblem(OCP):
         J = self.kinematics.ee_jac(q)            # (N, 2, 3)
         Qe = e @ self.Q                          # (N, 2)
         lx = np.zeros((N, 6))
-        lx[:, :3] = 2 * dt * np.einsum("ki,kij->kj", Qe, J)
+        lx[:, :3] = 2 * dt * (Qe[:, None, :] @ J)[:, 0]
         lxx = np.zeros((N, 6, 6))
-        lxx[:, :3, :3] = 2 * dt * np.einsum("kia,ij,kjb->kab", J, self.Q, J)
+        lxx[:, :3, :3] = 2 * dt * (np.swapaxes(J, 1, 2) @ (self.Q @ J))
         if not self.gauss_newton:
             Hs = self.kinematics.ee_hess(q)      # (N, 2, 3, 3)
             lxx[:, :3, :3] += 2 * dt * np.einsum("ki,kiab->kab", Qe, Hs)

@@ -247,6 +247,8 @@ class ArmModel:
             x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
             Phi = np.eye(6) + h / 6.0 * (X1 + 2 * X2 + 2 * X3 + X4)
             Gam = h / 6.0 * (U1 + 2 * U2 + 2 * U3 + U4)
+            if substeps == 1:
+                return x, Phi, Gam
             A = Phi @ A
             B = Phi @ B + Gam
         return x, A, B

@@ -1,0 +1,347 @@
+"""Paper reproductions and timing benchmarks (`hil bench ...`).
+
+- `lqr`: Fig. 1 of the paper (Section V): cost error of FF, FB, MPC(20), MPC(1) and HIL-OC
+  against the directly solved optimum of the cLQR, over the model error s.
+- `timing`: the online step and the offline sweep of HIL-OC, and one MPC(20) step.
+- `arm` (harness.arm_bench): Section VI on the FMU plant.
+"""
+from __future__ import annotations
+
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+from plants.errors import UserError
+
+
+# ---- progress ----------------------------------------------------------------
+
+class Progress:
+    """A one-line progress bar on stderr (plain text when stderr is not a terminal)."""
+
+    def __init__(self, total: int, label: str):
+        self.total, self.label, self.done = total, label, 0
+        self.t0 = time.monotonic()
+        self.tty = sys.stderr.isatty()
+
+    def step(self, note: str = "") -> None:
+        self.done += 1
+        frac = self.done / max(self.total, 1)
+        elapsed = time.monotonic() - self.t0
+        eta = elapsed / frac - elapsed if frac > 0 else 0.0
+        bar = "#" * int(30 * frac)
+        line = f"{self.label} [{bar:<30}] {self.done}/{self.total} {elapsed:5.0f}s eta {eta:4.0f}s {note}"
+        if self.tty:
+            print("\r" + line[:120], end="", file=sys.stderr, flush=True)
+            if self.done == self.total:
+                print(file=sys.stderr)
+        elif self.done == self.total or self.done % max(1, self.total // 10) == 0:
+            print(line, file=sys.stderr, flush=True)
+
+
+# ---- Fig. 1 --------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class LQRSetup:
+    n: int = 20
+    eig_range: tuple[float, float] = (-0.25, 0.25)
+    seed: int = 0
+    dt: float = 0.1
+    N: int = 50
+    max_trials: int = 50
+    alpha0: float = 1.0
+    hessians: tuple[str, ...] = ("ddp", "literal")
+    mpc_horizons: tuple[int, ...] = (20, 1)
+
+    def build(self):
+        from controller.problem import LQRProblem
+        from plants.lti import LTIFamily
+
+        fam = LTIFamily.make(n=self.n, eig_range=self.eig_range, seed=self.seed)
+        x0 = np.linspace(-1.0, 1.0, self.n)
+        eye = np.eye(self.n)
+        prob = LQRProblem.make(fam.true, eye, eye, x0, -1.0, 1.0, self.dt, self.N)
+        return fam, prob
+
+
+UNSTABLE_FACTOR = 1e3  # a closed loop whose cost exceeds 1000 I_opt has diverged
+
+
+def diverged(X: np.ndarray) -> bool:
+    """The closed loop ends farther from the origin than it started (the regulator failed)."""
+    return not np.all(np.isfinite(X)) or np.linalg.norm(X[-1]) > np.linalg.norm(X[0])
+
+
+def lqr_optimum(setup: LQRSetup) -> dict:
+    from controller.direct import solve_lqr_direct
+
+    fam, prob = setup.build()
+    _, I_opt, kkt = solve_lqr_direct(prob, *fam.true.discretize(prob.dt))
+    return {"I_opt": I_opt, "kkt_residual": kkt}
+
+
+def lqr_point(args: tuple[LQRSetup, float, float]) -> dict:
+    """Every method at one s; eps in % of I_opt."""
+    from controller.baselines import FB, FF, LinearMPC, algorithm1
+    from controller.hiloc import HILOC, HILOCSettings
+    from controller.problem import LinearModel
+    from harness.inprocess import LTIPlant, run_method
+
+    setup, s, I_opt = args
+    fam, prob = setup.build()
+    model = LinearModel.from_system(fam.model(s), prob.dt)
+    plant = LTIPlant(fam.true, prob.dt, prob.x0)
+    out: dict = {"s": s, "methods": {}}
+
+    def record(name, trial, **extra):
+        X, _, outcome = trial
+        cost = outcome.cost
+        eps = (cost - I_opt) / I_opt * 100 if math.isfinite(cost) else math.inf
+        unstable = not math.isfinite(cost) or cost > UNSTABLE_FACTOR * I_opt or diverged(X)
+        out["methods"][name] = {"eps_pct": eps, "cost": cost,
+                                "status": "unstable" if unstable else "ok", **extra}
+
+    sol = algorithm1(prob, model, hessian=setup.hessians[0])
+    out["algorithm1"] = {"iterations": sol.iterations, "status": sol.status, "recoveries": sol.recoveries}
+    for method in (FF(prob, sol), FB(prob, sol)):
+        record(method.name, run_method(method, plant, prob)[-1])
+    for horizon in setup.mpc_horizons:
+        method = LinearMPC(prob, model.Ad, model.Bd, horizon)
+        record(method.name, run_method(method, plant, prob)[-1])
+    for hessian in setup.hessians:
+        h = HILOC(prob, model, settings=HILOCSettings(hessian=hessian, alpha0=setup.alpha0,
+                                                       max_trials=setup.max_trials))
+        trials = run_method(h, plant, prob)
+        costs = [o.cost for _, _, o in trials]
+
+        def first_within(tol):
+            best = math.inf
+            for o in (o for _, _, o in trials):
+                best = min(best, o.cost) if o.accepted else best
+                if best <= I_opt * (1 + tol):
+                    return o.trial + 1  # trials run, the initial one included
+            return None
+
+        name = "HIL-OC" if hessian == setup.hessians[0] else f"HIL-OC ({hessian})"
+        best = min((t for t in trials if t[2].accepted), key=lambda t: t[2].cost)
+        record(name, best, trials=len(trials), accepted=sum(o.accepted for _, _, o in trials),
+               trials_to_0_5pct=first_within(5e-3), trials_to_0_05pct=first_within(5e-4),
+               reason=h.reason, costs=costs)
+    return out
+
+
+def parse_floats(text: str, name: str, count: int | None = None) -> list[float]:
+    try:
+        vals = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise UserError(f"{name}: expected comma-separated numbers, got {text!r}") from None
+    if count is not None and len(vals) != count:
+        raise UserError(f"{name}: expected {count} comma-separated numbers, got {text!r}")
+    if not vals or not all(math.isfinite(v) for v in vals):
+        raise UserError(f"{name}: expected finite numbers, got {text!r}")
+    return vals
+
+
+def run_lqr_bench(setup: LQRSetup, s_values: list[float], jobs: int) -> dict:
+    opt = lqr_optimum(setup)
+    progress = Progress(len(s_values), "bench lqr")
+    points = []
+    args = [(setup, s, opt["I_opt"]) for s in s_values]
+    if jobs > 1:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            for p in pool.map(lqr_point, args):
+                points.append(p)
+                progress.step(f"s={p['s']:.3f}")
+    else:
+        for a in args:
+            points.append(lqr_point(a))
+            progress.step(f"s={a[1]:.3f}")
+    return {"setup": {k: getattr(setup, k) for k in setup.__dataclass_fields__}, **opt, "points": points}
+
+
+def _fmt_eps(m: dict) -> str:
+    if m["status"] == "unstable":
+        return f"unstable({m['eps_pct']:.3g})"
+    return f"{m['eps_pct']:.3g}"
+
+
+def print_lqr_table(result: dict, rows: list[float] | None = None) -> None:
+    points = result["points"]
+    if rows is not None:
+        chosen = []
+        for r in rows:
+            p = min(points, key=lambda p: abs(p["s"] - r))
+            if p not in chosen:
+                chosen.append(p)
+        points = chosen
+    names = list(points[0]["methods"])
+    print(f"I_opt = {result['I_opt']:.10g}   KKT residual of the direct solution = {result['kkt_residual']:.2e}")
+    print("cost error eps = (I - I_opt) / I_opt in %; HIL-OC: trials run / accepted, and trials "
+          "until within 0.5 % and 0.05 %")
+    head = f"{'s':>6} " + " ".join(f"{n:>16}" for n in names)
+    print(head)
+    for p in points:
+        cells = []
+        for n in names:
+            m = p["methods"][n]
+            cell = _fmt_eps(m)
+            if "trials" in m:
+                cell += f" {m['trials']}/{m['accepted']}"
+            cells.append(f"{cell:>16}")
+        print(f"{p['s']:6.3f} " + " ".join(cells))
+    hil = [n for n in names if n.startswith("HIL-OC")]
+    for n in hil:
+        t05 = [p["methods"][n]["trials_to_0_5pct"] for p in points]
+        t005 = [p["methods"][n]["trials_to_0_05pct"] for p in points]
+        print(f"{n}: trials to 0.5 %: " + " ".join("-" if t is None else str(t) for t in t05))
+        print(f"{n}: trials to 0.05 %: " + " ".join("-" if t is None else str(t) for t in t005))
+
+
+def plot_lqr(result: dict, path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    points = result["points"]
+    s = [p["s"] for p in points]
+    style = {"FF": ("r*", "FF (Algorithm 1, open loop)"), "FB": ("b^", "FB (Algorithm 1 + feedback)"),
+             "MPC(20)": ("gs", "MPC (n_t = 20)"), "HIL-OC": ("ko", "HIL-OC (Algorithm 2)")}
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for name in points[0]["methods"]:
+        eps = [p["methods"][name]["eps_pct"] if p["methods"][name]["status"] == "ok" else np.nan
+               for p in points]
+        fmt, label = style.get(name, ("x", name))
+        if all(np.isnan(eps)):
+            continue
+        ax.semilogy(s, np.maximum(eps, 1e-12), fmt, ms=4, mfc="none", label=label)
+    ax.set_xlabel("model error s")
+    ax.set_ylabel("cost error eps [%]")
+    ax.set_title(f"cLQR n = m = {result['setup']['n']}: cost error against the exact optimum")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def cmd_bench_lqr(args) -> int:
+    lo_hi = parse_floats(args.eig_range, "--eig-range", 2)
+    if lo_hi[0] > lo_hi[1]:
+        raise UserError(f"--eig-range: expected lo <= hi, got {args.eig_range}")
+    if args.s_values:
+        s_values = parse_floats(args.s_values, "--s-values")
+    else:
+        if args.s_points < 1:
+            raise UserError(f"--s-points: expected a positive count, got {args.s_points}")
+        s_values = list(np.linspace(0.0, 0.5, args.s_points))
+    if any(not 0 <= s < 1 for s in s_values):
+        raise UserError("--s-values: expected model errors s in [0, 1)")
+    if args.n < 1:
+        raise UserError(f"--n: expected a positive state dimension, got {args.n}")
+    hessians = ("ddp", "literal") if args.hessian == "both" else (args.hessian,)
+    setup = LQRSetup(n=args.n, eig_range=tuple(lo_hi), seed=args.seed, max_trials=args.max_trials,
+                     alpha0=args.alpha0, hessians=hessians)
+    jobs = args.jobs or os.cpu_count() or 1
+    result = run_lqr_bench(setup, s_values, jobs)
+    rows = None if len(s_values) <= 12 else [0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5]
+    print_lqr_table(result, rows)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(result, fh, indent=1, default=float)
+        print(f"wrote {args.json}")
+    if args.plot:
+        plot_lqr(result, args.plot)
+        print(f"wrote {args.plot}")
+    return 0
+
+
+# ---- timing ------------------------------------------------------------------------
+
+def _stats(ns: list[int]) -> dict:
+    a = np.asarray(ns, float) / 1e3
+    return {"median_us": float(np.median(a)), "p99_us": float(np.percentile(a, 99)),
+            "max_us": float(a.max()), "samples": len(a)}
+
+
+def timing(repeats: int = 20) -> dict:
+    """HIL-OC online step (m = 3 and m = 20), offline sweep (arm and cLQR), one MPC(20) step."""
+    from controller.baselines import LinearMPCPolicy
+    from controller.hiloc import OnlineStep, offline_sweep
+    from controller.problem import ArmDiscreteModel, ArmReachProblem, LinearModel
+    from plants.arm import ArmModel
+    from plants.params import NOMINAL
+
+    rng = np.random.default_rng(0)
+    clock = time.perf_counter_ns
+    res: dict = {}
+
+    # the arm: a reference from a smooth torque, then measured states near it
+    arm = ArmReachProblem.paper()
+    arm_model = ArmDiscreteModel(ArmModel(NOMINAL), arm.dt)
+    t = arm.times()[:, None]
+    U = 0.05 * np.sin(2 * np.pi * t / arm.T * np.array([1.0, 2.0, 3.0]))
+    X = arm_model.rollout(arm.x0, U)
+    dU = 0.01 * rng.standard_normal(U.shape)
+    fam, lqr = LQRSetup().build()
+    lqr_model = LinearModel.from_system(fam.model(0.2), lqr.dt)
+    UL = 0.3 * rng.uniform(-1, 1, size=(lqr.N, lqr.m))
+    XL = lqr_model.rollout(lqr.x0, UL)
+
+    for name, prob, model, Xr, Ur in (("arm", arm, arm_model, X, U), ("lqr", lqr, lqr_model, XL, UL)):
+        times = []
+        for _ in range(repeats if name == "arm" else 5 * repeats):
+            t0 = clock()
+            sweep = offline_sweep(prob, model, Xr, Ur, dU if name == "arm" else 0 * Ur)
+            times.append(clock() - t0)
+        res[f"offline_sweep_{name}"] = _stats(times) | {"n": prob.n, "N": prob.N}
+        step = OnlineStep(prob, sweep, Xr, Ur, 0.5)
+        noise = 0.01 * rng.standard_normal(Xr.shape)
+        Xm = Xr + noise
+        times = []
+        for _ in range(3 if name == "arm" else 100):
+            for j in range(prob.N):
+                x = Xm[j]
+                t0 = clock()
+                step(j, x)
+                times.append(clock() - t0)
+        res[f"online_step_m{prob.m}"] = _stats(times) | {"problem": name}
+
+    mpc = LinearMPCPolicy(lqr, lqr_model.Ad, lqr_model.Bd, 20)
+    mpc(0, lqr.x0)  # builds the horizon QP once
+    times = []
+    for _ in range(200):
+        x = lqr.x0 + 0.1 * rng.standard_normal(lqr.n)
+        t0 = clock()
+        mpc(0, x)
+        times.append(clock() - t0)
+    res["mpc20_step"] = _stats(times) | {"variables": 20 * lqr.m}
+    return res
+
+
+TARGETS_US = {"online_step_m3": 10.0, "online_step_m20": 20.0,
+              "offline_sweep_arm": 20000.0, "offline_sweep_lqr": 5000.0}
+PAPER_US = {"online_step_m3": 30.0, "online_step_m20": 200.0,
+            "offline_sweep_arm": 60000.0, "offline_sweep_lqr": 90000.0}
+
+
+def cmd_bench_timing(args) -> int:
+    res = timing(args.repeats)
+    print(f"{'what':<20} {'median':>11} {'p99':>11} {'target':>9} {'paper':>9}")
+    for k, v in res.items():
+        tgt = TARGETS_US.get(k)
+        pap = PAPER_US.get(k)
+        unit = 1e3 if "sweep" in k else 1.0
+        u = "ms" if "sweep" in k else "us"
+        f = lambda x: "-" if x is None else f"{x / unit:.3g} {u}"
+        print(f"{k:<20} {v['median_us'] / unit:>8.3g} {u} {v['p99_us'] / unit:>8.3g} {u} {f(tgt):>9} {f(pap):>9}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"results": res, "targets_us": TARGETS_US, "paper_us": PAPER_US}, fh, indent=1)
+        print(f"wrote {args.json}")
+    return 0
