@@ -8,7 +8,8 @@
   precomputed, so the step is a few microseconds.
 
 The iteration (`HILOC`) decides over trials. Alpha policy: the first trial after u^0
-uses alpha = 1. A trial whose measured cost does not decrease is rejected: the reference
+uses alpha0 (1 by default, as the paper; `alpha_next` sets the alpha after the first
+accepted trial and `alpha_max` caps it). A trial whose measured cost does not decrease is rejected: the reference
 stays and alpha halves; the sweep is reused, except that its coupling term (20) with the
 previous update du^{i-1} is dropped (`reset_coupling`, one extra offline sweep, no extra
 trial). That term extrapolates the last update; once a step has failed, the
@@ -35,12 +36,12 @@ from controller.sweep import Linearization, SweepData
 
 
 def offline_sweep(problem, model, X: np.ndarray, U: np.ndarray, dU: np.ndarray,
-                  hessian: str = "ddp") -> SweepData:
+                  hessian: str = "ddp", h_floor: float = 0.0, coupling: float = 1.0) -> SweepData:
     """Sweep data along the measured (X, U) with the previous update dU."""
     dU = np.asarray(dU, float)
     if dU.shape != (problem.N, problem.m):
         raise ValueError(f"previous update: expected shape ({problem.N}, {problem.m}), got {dU.shape}")
-    return Linearization(problem, model, X, U, hessian).decoupled(dU)
+    return Linearization(problem, model, X, U, hessian, h_floor).decoupled(dU, coupling)
 
 
 class OnlineStep:
@@ -102,7 +103,11 @@ class TrialOutcome:
 @dataclass
 class HILOCSettings:
     hessian: str = "ddp"
-    alpha0: float = 1.0
+    h_floor: float = 0.0      # relative eigenvalue floor of the QP Hessian (controller.sweep)
+    coupling: float = 1.0     # scale of the du^{i-1} term of (20); 1 = the paper
+    alpha0: float = 1.0       # alpha of the first trial with the online QP
+    alpha_next: float = 0.0   # alpha after the first accepted one (0: keep alpha0's chain)
+    alpha_max: float = 1.0
     alpha_grow: float = 1.0
     alpha_patience: int = 1   # accepted trials in a row before alpha grows
     alpha_min: float = 1.0 / 1024
@@ -114,6 +119,10 @@ class HILOCSettings:
     def __post_init__(self):
         if not 0 < self.alpha0 <= 1:
             raise ValueError(f"alpha0: expected a value in (0, 1], got {self.alpha0}")
+        if not 0 < self.alpha_max <= 1 or self.alpha0 > self.alpha_max:
+            raise ValueError(f"alpha_max: expected a value in [alpha0, 1], got {self.alpha_max}")
+        if not 0 <= self.alpha_next <= 1:
+            raise ValueError(f"alpha_next: expected a value in [0, 1], got {self.alpha_next}")
         if self.alpha_grow < 1:
             raise ValueError(f"alpha_grow: expected >= 1, got {self.alpha_grow}")
         if not 0 < self.alpha_min <= self.alpha0:
@@ -166,9 +175,9 @@ class HILOC:
             return self._policy
         if self.lin is None:
             self.lin = Linearization(self.problem, self.model, self.X_ref, self.U_ref,
-                                     self.settings.hessian)
+                                     self.settings.hessian, self.settings.h_floor)
         if self.sweep is None:
-            self.sweep = self.lin.decoupled(self.dU_prev)
+            self.sweep = self.lin.decoupled(self.dU_prev, self.settings.coupling)
         self._policy = OnlineStep(self.problem, self.sweep, self.X_ref, self.U_ref, self.alpha)
         return self._policy
 
@@ -191,10 +200,14 @@ class HILOC:
         self.outcomes.append(out)
         if accepted:
             converged = abs(change) <= s.eps_I * abs(self.cost_ref) and du_sum <= s.eps_u
+            first = not any(o.accepted for o in self.outcomes[1:-1])
             self._accept(X, U, cost, dU)
             self._streak += 1
-            if self._streak >= s.alpha_patience:
-                self.alpha = min(1.0, self.alpha * s.alpha_grow)
+            if first and s.alpha_next > 0:
+                self.alpha = min(s.alpha_max, s.alpha_next)
+                self._streak = 0
+            elif self._streak >= s.alpha_patience:
+                self.alpha = min(s.alpha_max, self.alpha * s.alpha_grow)
                 self._streak = 0
             if converged:
                 self._finish("converged")

@@ -31,6 +31,19 @@ dt -> 0. At a fixed point (du = 0, dx = 0) p is the exact adjoint of the discret
 and the QP's optimality is its KKT condition: the iterations converge to the exact
 optimum of the discretised problem. Non-PD H_k are made PD by modified Cholesky.
 
+Two options for problems where the paper's literal choice misbehaves (both leave the
+fixed point unchanged: at du = 0, dx = 0 the QP's KKT condition involves only h):
+- `h_floor`: raise H_k's eigenvalues to at least h_floor * its largest. On the arm, the
+  straight start is a kinematic singularity, the Gauss-Newton P has rank 1 in the
+  end-effector output, and the feedback H^-1 K acts through a direction whose zeros move
+  into the right half-plane as soon as the plant has joint damping or stiffness the model
+  lacks (viscous, Coulomb, cables): the closed loop grows at ~100 /s for every alpha.
+  A floor of 0.1 turns the gain towards M^-1 J' (collocated) and the loop is stable.
+- `coupling`: scale the (l_xu + A'PB) du^{i-1} term of (20). Over 4 s the Lyapunov P of
+  the undamped arm model is ~10^4 times l_xx; the term then predicts a costate change the
+  closed loop never produces (16x the gradient, pointing against it after trial 1), and
+  every trial after the first is rejected; 0 drops it.
+
 The P and p recursions are linear; they run as blocked backward scans (sequential over
 ~sqrt(N) blocks, vectorised within), since a Python loop over N = 4000 steps of 6x6
 products would dominate the offline time.
@@ -125,13 +138,23 @@ class SweepData:
     p: np.ndarray   # (N+1, n)
 
 
+def floor_eigenvalues(H: np.ndarray, rel: float) -> np.ndarray:
+    """Each H_k with its eigenvalues raised to at least rel * its largest one."""
+    w, V = np.linalg.eigh(H)
+    w = np.maximum(w, rel * w[..., -1:])
+    return (V * w[..., None, :]) @ np.swapaxes(V, -1, -2)
+
+
 class Linearization:
     """Model and cost derivatives along one reference, and the P recursion (which does
     not depend on the control update)."""
 
-    def __init__(self, problem, model, X: np.ndarray, U: np.ndarray, hessian: str = "ddp"):
+    def __init__(self, problem, model, X: np.ndarray, U: np.ndarray, hessian: str = "ddp",
+                 h_floor: float = 0.0):
         if hessian not in HESSIANS:
             raise ValueError(f"hessian: expected one of {HESSIANS}, got {hessian!r}")
+        if not 0.0 <= h_floor <= 1.0:
+            raise ValueError(f"h_floor: expected a value in [0, 1], got {h_floor}")
         X, U = problem.check_trajectory(X, U, "reference")
         self.X, self.U = X, U
         self.A, self.B = model.jacobians(X, U)
@@ -142,7 +165,7 @@ class Linearization:
         self.PB = self.P[1:] @ self.B                                     # P_{k+1} B_k
         PBt = np.swapaxes(self.PB, -1, -2)
         H = self.d.luu + self.B.swapaxes(-1, -2) @ self.PB if hessian == "ddp" else self.d.luu
-        self.H = make_pd(H)
+        self.H = floor_eigenvalues(make_pd(H), h_floor) if h_floor > 0 else make_pd(H)
         self.K = self.d.lux + PBt @ self.A
 
     def coupling(self, dU: np.ndarray) -> np.ndarray:
@@ -151,9 +174,11 @@ class Linearization:
         return (np.einsum("kmn,km->kn", self.d.lux, dU)
                 + (np.swapaxes(self.A, -1, -2) @ Pdu[..., None])[..., 0])
 
-    def decoupled(self, dU: np.ndarray) -> SweepData:
-        """Algorithm 2's offline sweep (19)-(20) with the previous update dU."""
-        p = self.scan.vector(self.d.lx + self.coupling(dU), self.phix)
+    def decoupled(self, dU: np.ndarray, coupling: float = 1.0) -> SweepData:
+        """Algorithm 2's offline sweep (19)-(20) with the previous update dU (scaled by
+        `coupling`: 1 is the paper's (20), 0 drops the term)."""
+        c = self.d.lx if coupling == 0 else self.d.lx + self.coupling(coupling * dU)
+        p = self.scan.vector(c, self.phix)
         h = self.d.lu + (np.swapaxes(self.B, -1, -2) @ p[1:, :, None])[..., 0]
         return SweepData(self.H, self.K, h, self.P, p)
 

@@ -175,9 +175,12 @@ def test_s0_algorithm1_and_hiloc_reach_the_direct_optimum():
     ff = run_method(FF(prob, sol), plant, prob)[-1][2].cost
     assert abs(ff - I_opt) <= 1e-6 * I_opt
 
-    h = HILOC(prob, model, settings=HILOCSettings(max_trials=200, eps_I=1e-12))
-    run_method(h, plant, prob)
-    assert abs(h.cost_ref - I_opt) <= 1e-6 * I_opt, (h.cost_ref, I_opt, h.reason)
+    for settings_ in (HILOCSettings(max_trials=200, eps_I=1e-12),
+                      # the arm's robustifications leave the fixed point where it is
+                      HILOCSettings(max_trials=200, eps_I=1e-12, h_floor=0.1, coupling=0.0)):
+        h = HILOC(prob, model, settings=settings_)
+        run_method(h, plant, prob)
+        assert abs(h.cost_ref - I_opt) <= 1e-6 * I_opt, (h.cost_ref, I_opt, h.reason, settings_)
 
 
 def _lqr_qp(prob, Ad, Bd):
