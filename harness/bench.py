@@ -214,11 +214,11 @@ def plot_lqr(result: dict, path: str) -> None:
              "MPC(20)": ("gs", "MPC (n_t = 20)"), "HIL-OC": ("ko", "HIL-OC (Algorithm 2)")}
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for name in points[0]["methods"]:
-        eps = [p["methods"][name]["eps_pct"] if p["methods"][name]["status"] == "ok" else np.nan
-               for p in points]
+        ms = [p["methods"][name] for p in points]
+        if all(m["status"] == "unstable" for m in ms):
+            continue  # MPC(1): unstable at every s, as in the paper (not drawn there either)
+        eps = [m["eps_pct"] for m in ms]
         fmt, label = style.get(name, ("x", name))
-        if all(np.isnan(eps)):
-            continue
         ax.semilogy(s, np.maximum(eps, 1e-12), fmt, ms=4, mfc="none", label=label)
     ax.set_xlabel("model error s")
     ax.set_ylabel("cost error eps [%]")

@@ -1,8 +1,106 @@
-"""The harness's subcommands: `hil bench ...` (and, as the harness grows, run/analyze)."""
+"""The harness's subcommands: run, config, analyze, compare, export, bench."""
 from __future__ import annotations
+
+import sys
+
+from plants.errors import UserError
+
+
+def _overrides(items: list[str]) -> dict:
+    """--set SECTION.KEY=VALUE (VALUE in TOML syntax; bare words are strings)."""
+    import tomllib
+    out: dict = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        section, dot, name = key.strip().partition(".")
+        if not sep or not dot or not section or not name:
+            raise UserError(f"--set {item!r}: expected SECTION.KEY=VALUE, e.g. task.T=1.0")
+        try:
+            parsed = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            parsed = value
+        out.setdefault(section, {})[name] = parsed
+    return out
+
+
+def load_config(args):
+    from harness.config import load
+    cfg = load(getattr(args, "config", None))
+    sets = _overrides(getattr(args, "set", None))
+    quick = {}
+    for flag, (sec, key) in {"method": ("method", "name"), "bus": ("wire", "bus"),
+                             "timing": ("wire", "timing"), "sensing": ("wire", "sensing"),
+                             "trials": ("method", "max_trials"), "out": ("output", "dir"),
+                             "name": ("output", "name")}.items():
+        v = getattr(args, flag, None)
+        if v is not None:
+            quick.setdefault(sec, {})[key] = v
+    if getattr(args, "no_plant", False):
+        quick.setdefault("wire", {})["start_plant"] = False
+    params = {}
+    for p in getattr(args, "param", None) or []:
+        k, sep, v = p.partition("=")
+        if not sep:
+            raise UserError(f"--param {p!r}: expected NAME=VALUE")
+        try:
+            params[k.strip()] = float(v)
+        except ValueError:
+            raise UserError(f"--param {p!r}: expected a number after '='") from None
+    if params:
+        quick.setdefault("plant", {})["params"] = {**cfg.plant.params, **params}
+    for sec, body in quick.items():
+        sets.setdefault(sec, {}).update(body)
+    return cfg.with_overrides(**sets) if sets else cfg
+
+
+def _add_run_options(p) -> None:
+    p.add_argument("--config", metavar="FILE", help="TOML configuration (default: the built-in Section VI task)")
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="override one field, e.g. --set task.T=1.0 (repeatable)")
+    p.add_argument("--method", choices=("hiloc", "ff", "fb", "rti"), help="controller (default hiloc)")
+    p.add_argument("--bus", help="virtual (default), socketcan:vcan0, or any python-can INTERFACE:CHANNEL")
+    p.add_argument("--timing", choices=("lockstep", "realtime"), help="SYNC timing (default lockstep)")
+    p.add_argument("--sensing", choices=("encoders", "ideal"), help="state from 12-bit encoders or bench truth")
+    p.add_argument("--trials", type=int, help="trial budget")
+    p.add_argument("--param", action="append", metavar="NAME=VALUE", help="plant (FMU) parameter override")
+    p.add_argument("--no-plant", action="store_true", help="do not start a stand-in plant: real hardware answers")
 
 
 def register(sub) -> None:
+    run = sub.add_parser("run", help="run a session: the arm teaches itself the task, trial by trial",
+                         description="Iterative HIL-OC (or a baseline) over CAN against the arm; every frame "
+                                     "and decision goes to an MCAP file under logs/.")
+    _add_run_options(run)
+    run.add_argument("--out", help="output folder (default logs)")
+    run.add_argument("--name", help="file name stem (default: date-time-method)")
+    run.add_argument("--resume", metavar="LOG.mcap", help="continue the session in this log")
+    run.set_defaults(func=_run)
+
+    cfg = sub.add_parser("config", help="show the effective configuration")
+    csub = cfg.add_subparsers(dest="config_command", metavar="ACTION")
+    cfg.set_defaults(func=lambda args: (cfg.print_help(), 2)[1])
+    show = csub.add_parser("show", help="print the effective configuration as TOML")
+    show.add_argument("file", nargs="?", help="TOML configuration (default: the built-in defaults)")
+    show.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override one field")
+    show.set_defaults(func=_config_show)
+
+    an = sub.add_parser("analyze", help="summarise a session log (cost, timing, frames); --plot for figures")
+    an.add_argument("log", help="session .mcap file")
+    an.add_argument("--plot", metavar="DIR", help="write Fig. 3 style PNGs and a compute-time histogram")
+    an.add_argument("--json", metavar="FILE", help="write the summary as JSON")
+    an.set_defaults(func=_analyze)
+
+    cmp_ = sub.add_parser("compare", help="a cost table (and overlay plot) of several session logs")
+    cmp_.add_argument("logs", nargs="+", help="session .mcap files")
+    cmp_.add_argument("--plot", metavar="FILE.png", help="overlay of the end-effector paths")
+    cmp_.set_defaults(func=_compare)
+
+    ex = sub.add_parser("export", help="write a log's CAN traffic as BLF, ASC or candump .log")
+    ex.add_argument("log", help="session .mcap file")
+    ex.add_argument("--format", choices=("blf", "asc", "log"), required=True)
+    ex.add_argument("--out", metavar="FILE", help="output file (default: the log's name with the format suffix)")
+    ex.set_defaults(func=_export)
+
     bench = sub.add_parser("bench", help="paper reproductions and timing benchmarks",
                            description="Reproduce the paper's figures and time the controller.")
     bsub = bench.add_subparsers(dest="bench_command", metavar="BENCH")
@@ -33,6 +131,62 @@ def register(sub) -> None:
     tim.add_argument("--repeats", type=int, default=20, help="repetitions of the arm sweep (default 20)")
     tim.add_argument("--json", default=None, metavar="FILE", help="write the figures as JSON")
     tim.set_defaults(func=_bench_timing)
+
+
+def _run(args):
+    from harness.session import Session
+    if args.resume:
+        if args.config or args.set:
+            raise UserError("--resume: the session continues with the configuration in its log; "
+                            "drop --config/--set")
+        session = Session.resume(args.resume)
+        print(f"resuming {args.resume}: {len(session.replay)} completed trials replayed")
+    else:
+        session = Session(load_config(args))
+    res = session.run()
+    print(f"{'interrupted' if res.interrupted else 'finished'}: {len(res.outcomes)} trials, "
+          f"{sum(o.accepted for o in res.outcomes)} accepted, best cost {res.best_cost:.6g}"
+          + (f", stopped: {res.reason}" if res.reason else ""))
+    print(f"log: {res.path}   (hil analyze {res.path} --plot DIR)")
+    return 130 if res.interrupted else 0
+
+
+def _config_show(args):
+    from harness.config import load
+    cfg = load(args.file)
+    sets = _overrides(args.set)
+    if sets:
+        cfg = cfg.with_overrides(**sets)
+    sys.stdout.write(cfg.to_toml())
+    return 0
+
+
+def _analyze(args):
+    import json
+    from harness.analyze import open_log, plot_session, print_summary, summarize
+    log = open_log(args.log)
+    s = summarize(log)
+    print_summary(s)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(s, fh, indent=1, default=str)
+        print(f"wrote {args.json}")
+    if args.plot:
+        for p in plot_session(log, args.plot):
+            print(f"wrote {p}")
+    return 0
+
+
+def _compare(args):
+    from harness.analyze import compare
+    compare(args.logs, args.plot)
+    return 0
+
+
+def _export(args):
+    from harness.analyze import export
+    print(f"wrote {export(args.log, args.format, args.out)}")
+    return 0
 
 
 def _bench_lqr(args):

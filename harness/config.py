@@ -4,11 +4,14 @@ Section VI task on the embedded default (virtual bus, bundled FMU, lockstep).
     [task]     T, dt, Q, R, u_max, lift, gauss_newton
     [model]    preset (NOMINAL | TRUE), params (overrides), substeps
     [plant]    fmu (path; "" = bundled), params (overrides of the FMU's defaults),
-               encoder_noise (counts, std), seed
-    [wire]     bus, timing (lockstep | realtime), setpoint_delay (0 | 1 cycles),
-               sensing (encoders | ideal), estimator, start_plant, measure_timeout
-    [method]   name (hiloc | ff | fb | rti), hessian, alpha0, alpha_grow, alpha_patience,
-               alpha_min, eps_I, eps_u, max_trials, reset_coupling, rti_every, alg1_max_iter
+               encoder_noise (rad, std, added before quantisation), seed
+    [wire]     bus, timing (lockstep | realtime), setpoint_timing (ideal: applied right
+               after the SYNC they answer | delayed: one cycle later, as CST drives),
+               sensing (encoders | ideal), estimator (alpha-beta | lowpass | diff),
+               bandwidth (Hz), start_plant, measure_timeout
+    [method]   name (hiloc | ff | fb | rti), hessian, h_floor, coupling, alpha0,
+               alpha_next, alpha_max, alpha_grow, alpha_patience, alpha_min, eps_I, eps_u,
+               max_trials, reset_coupling, rti_every, alg1_max_iter
     [output]   dir, name
 
 Every error names the field and what was expected, in one line (plants.errors.UserError).
@@ -115,24 +118,33 @@ class Plant:
 class Wire:
     bus: str = "virtual"
     timing: str = "lockstep"
-    setpoint_delay: int = 0
+    setpoint_timing: str = "ideal"
     sensing: str = "encoders"
     estimator: str = "alpha-beta"
+    bandwidth: float = 40.0
     start_plant: bool = True
     measure_timeout: float = 1.0
 
 
 @dataclass(frozen=True)
 class Method:
+    """Defaults for the arm (measured, see README "Reproducing the paper"): the paper's
+    Algorithm 2 with the QP Hessian's eigenvalues floored at 0.1 of the largest and the
+    du^{i-1} coupling of (20) off; both leave the fixed point unchanged."""
+
     name: str = "hiloc"
     hessian: str = "ddp"
-    alpha0: float = 1.0
+    h_floor: float = 0.1
+    coupling: float = 0.0
+    alpha0: float = 1.0 / 32
+    alpha_next: float = 0.0
+    alpha_max: float = 1.0
     alpha_grow: float = 1.0
     alpha_patience: int = 1
     alpha_min: float = 1.0 / 1024
     eps_I: float = 1e-9
     eps_u: float = 1e-6
-    max_trials: int = 20
+    max_trials: int = 30
     reset_coupling: bool = True
     rti_every: int = 20
     alg1_max_iter: int = 300
@@ -166,8 +178,36 @@ class Config:
         return "\n".join(lines)
 
     def with_overrides(self, **sections) -> "Config":
-        """A copy with some fields changed: with_overrides(wire={"bus": "..."})."""
-        return from_dict({**self.as_dict(), **{k: {**self.as_dict()[k], **v} for k, v in sections.items()}})
+        """A copy with some fields changed (validated): with_overrides(wire={"bus": "..."})."""
+        d = self.as_dict()
+        return from_dict({**d, **{k: {**d[k], **v} for k, v in sections.items()}})
+
+    def hiloc_settings(self):
+        """The HIL-OC settings of [method]."""
+        from controller.hiloc import HILOCSettings
+        m = self.method
+        return HILOCSettings(hessian=m.hessian, h_floor=m.h_floor, coupling=m.coupling,
+                             alpha0=m.alpha0, alpha_next=m.alpha_next, alpha_max=m.alpha_max,
+                             alpha_grow=m.alpha_grow, alpha_patience=m.alpha_patience,
+                             alpha_min=m.alpha_min, eps_I=m.eps_I, eps_u=m.eps_u,
+                             max_trials=m.max_trials, reset_coupling=m.reset_coupling)
+
+    def make_problem(self):
+        """The arm reaching task of [task]."""
+        import numpy as np
+        from controller.problem import ArmReachProblem
+        from plants.params import Q0
+        t = self.task
+        return ArmReachProblem(N=round(t.T / t.dt), dt=t.dt, x0=np.array([*Q0, 0.0, 0.0, 0.0]),
+                               lo=np.full(3, -t.u_max), hi=np.full(3, t.u_max), Q=np.diag(t.Q),
+                               R=np.diag(t.R), lift=t.lift, gauss_newton=t.gauss_newton)
+
+    def make_model(self):
+        """The controller's discrete model of [model]."""
+        from controller.problem import ArmDiscreteModel
+        from plants.arm import ArmModel
+        params = PRESETS[self.model.preset].with_values(**self.model.params)
+        return ArmDiscreteModel(ArmModel(params), self.task.dt, self.model.substeps)
 
 
 def _toml_value(v) -> str:
@@ -228,9 +268,10 @@ def from_dict(d: dict) -> Config:
     w = {**asdict(Wire()), **d.get("wire", {})}
     wire = Wire(bus=_str("wire", "bus", w["bus"]),
                 timing=_choice("wire", "timing", w["timing"], ("lockstep", "realtime")),
-                setpoint_delay=_num("wire", "setpoint_delay", w["setpoint_delay"], lo=0, hi=1, integer=True),
+                setpoint_timing=_choice("wire", "setpoint_timing", w["setpoint_timing"], ("ideal", "delayed")),
                 sensing=_choice("wire", "sensing", w["sensing"], ("encoders", "ideal")),
-                estimator=_str("wire", "estimator", w["estimator"]),
+                estimator=_choice("wire", "estimator", w["estimator"], ("alpha-beta", "lowpass", "diff")),
+                bandwidth=_num("wire", "bandwidth", w["bandwidth"], positive=True),
                 start_plant=_bool("wire", "start_plant", w["start_plant"]),
                 measure_timeout=_num("wire", "measure_timeout", w["measure_timeout"], positive=True))
     if not wire.bus.strip():
@@ -239,7 +280,11 @@ def from_dict(d: dict) -> Config:
     method = Method(
         name=_choice("method", "name", me["name"], METHODS),
         hessian=_choice("method", "hessian", me["hessian"], ("ddp", "literal")),
+        h_floor=_num("method", "h_floor", me["h_floor"], lo=0.0, hi=1.0),
+        coupling=_num("method", "coupling", me["coupling"], lo=0.0, hi=1.0),
         alpha0=_num("method", "alpha0", me["alpha0"], lo=1e-9, hi=1.0),
+        alpha_next=_num("method", "alpha_next", me["alpha_next"], lo=0.0, hi=1.0),
+        alpha_max=_num("method", "alpha_max", me["alpha_max"], lo=1e-9, hi=1.0),
         alpha_grow=_num("method", "alpha_grow", me["alpha_grow"], lo=1.0, hi=16.0),
         alpha_patience=_num("method", "alpha_patience", me["alpha_patience"], positive=True, integer=True),
         alpha_min=_num("method", "alpha_min", me["alpha_min"], positive=True),
@@ -250,6 +295,9 @@ def from_dict(d: dict) -> Config:
         rti_every=_num("method", "rti_every", me["rti_every"], positive=True, integer=True),
         alg1_max_iter=_num("method", "alg1_max_iter", me["alg1_max_iter"], positive=True, integer=True),
     )
+    if method.alpha0 > method.alpha_max:
+        raise ConfigError(f"config method.alpha0: expected at most method.alpha_max = {method.alpha_max}, "
+                          f"got {method.alpha0}")
     if method.alpha_min > method.alpha0:
         raise ConfigError(f"config method.alpha_min: expected at most method.alpha0 = {method.alpha0}, "
                           f"got {method.alpha_min}")

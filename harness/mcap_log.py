@@ -145,6 +145,10 @@ class McapLog:
     def put(self, topic: str, t_ns: int, message: dict) -> None:
         self._q.put(("msg", topic, t_ns, message))
 
+    def put_raw(self, topic: str, t_ns: int, data: bytes) -> None:
+        """An already encoded message (copied from another log on resume)."""
+        self._q.put(("raw", topic, t_ns, data))
+
     def put_trial(self, bundle: dict) -> None:
         """A whole trial's arrays, encoded by the writer thread (see trial_messages)."""
         self._q.put(("trial", bundle))
@@ -180,6 +184,10 @@ class McapLog:
             try:
                 if kind == "msg":
                     self._write(*item[1:])
+                elif kind == "raw":
+                    _, topic, t_ns, data = item
+                    self._w.add_message(self._channels[topic], t_ns, data, t_ns, self._seq)
+                    self._seq += 1
                 elif kind == "trial":
                     for topic, t_ns, msg in trial_messages(item[1]):
                         self._write(topic, t_ns, msg)
@@ -204,7 +212,7 @@ def trial_messages(b: dict):
     """Messages of one trial from its arrays: frames, steps, truth (in time order per topic).
 
     b: trial, t0_ns and t0_perf (to map perf_counter seconds to wall ns), frames (list of
-    (t_perf, dir, id, extended, dlc, data bytes, error)), x (N+1, 6), x_ref (N+1, 6) or
+    (wall-clock s, dir, id, extended, dlc, data bytes, error)), x (N+1, 6), x_ref (N+1, 6) or
     None, u (N, 3), u_sent (N, 3), du (N, 3) or None, compute (N,), slack (N,), miss (N,),
     t_meas (N+1,), enc_raw (N+1, 3), enc_valid (N+1, 3), truth (dict q, qd, x_E, y_E,
     t (perf)) or None, steps (setpoints sent).
@@ -214,9 +222,10 @@ def trial_messages(b: dict):
     def ns(tp):
         return t0_ns + int((tp - t0p) * 1e9) if tp == tp else t0_ns
 
-    for (tp, d, cid, ext, dlc, data, err) in b["frames"]:
-        yield "/can/frame", ns(tp), {"timestamp": stamp(ns(tp)), "trial": trial, "dir": d, "id": cid,
-                                     "extended": ext, "dlc": dlc, "data": list(data), "error": err}
+    for (ts, d, cid, ext, dlc, data, err) in b["frames"]:  # ts: wall-clock seconds
+        t = int(ts * 1e9)
+        yield "/can/frame", t, {"timestamp": stamp(t), "trial": trial, "dir": d, "id": cid,
+                                "extended": ext, "dlc": dlc, "data": list(data), "error": err}
     x, u, u_sent = b["x"], b["u"], b["u_sent"]
     N = u.shape[0]
     xref = b.get("x_ref")

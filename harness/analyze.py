@@ -1,0 +1,305 @@
+"""Reading session logs: summaries, plots in the style of the paper's Fig. 3, comparisons,
+and export of the CAN traffic through python-can's writers.
+
+A log that was cut short (no summary section) is read record by record up to its last
+complete chunk.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from plants.errors import UserError
+
+
+@dataclass
+class Log:
+    path: Path
+    metadata: dict = field(default_factory=dict)
+    attachments: dict = field(default_factory=dict)
+    messages: dict = field(default_factory=dict)     # topic -> list of (log_time, dict)
+    raw: list = field(default_factory=list)          # (topic, log_time, bytes), file order
+    truncated: bool = False
+
+    def topic(self, name: str) -> list:
+        return self.messages.get(name, [])
+
+    def trials(self) -> list[dict]:
+        """Per trial: index, summary (or None), complete, X (N+1, 6), U (N, 3)."""
+        steps: dict[int, dict[int, dict]] = {}
+        for _, m in self.topic("/controller/step"):
+            steps.setdefault(m["trial"], {})[m["j"]] = m
+        summaries = {m["trial"]: (t, m) for t, m in self.topic("/trial/summary")}
+        out = []
+        for k in sorted(set(steps) | set(summaries)):
+            st = steps.get(k, {})
+            t_sum, summ = summaries.get(k, (None, None))
+            N = max(st) if st else 0
+            complete = (summ is not None and not summ.get("aborted") and summ.get("cost") is not None
+                        and len(st) == N + 1 and st.get(N, {}).get("final", False))
+            X = U = None
+            if complete:
+                X = np.array([st[j]["x"] for j in range(N + 1)], float)
+                U = np.array([st[j]["u_sent"] for j in range(N)], float)
+            out.append({"trial": k, "summary": summ, "summary_t": t_sum, "complete": complete,
+                        "X": X, "U": U, "steps": st})
+        return out
+
+
+def open_log(path: str | Path) -> Log:
+    from mcap.reader import NonSeekingReader
+
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"log not found: {p}")
+    log = Log(p)
+    with open(p, "rb") as fh:
+        head = fh.read(8)
+        if head[:5] != b"\x89MCAP":
+            raise UserError(f"{p}: not an MCAP file")
+        fh.seek(0)
+        reader = NonSeekingReader(fh)
+        try:
+            for schema, channel, message in reader.iter_messages():
+                log.raw.append((channel.topic, message.log_time, message.data))
+                log.messages.setdefault(channel.topic, []).append(
+                    (message.log_time, json.loads(message.data)))
+        except Exception:
+            log.truncated = True  # cut short: keep everything up to the last whole chunk
+    try:
+        with open(p, "rb") as fh:
+            from mcap.reader import make_reader
+            r = make_reader(fh)
+            for md in r.iter_metadata():
+                log.metadata[md.name] = dict(md.metadata)
+            for att in r.iter_attachments():
+                log.attachments[att.name] = att.data
+    except Exception:
+        log.truncated = True
+    return log
+
+
+# ---- the report -------------------------------------------------------------------------
+
+def _pct(a, q):
+    return float(np.percentile(a, q)) if len(a) else float("nan")
+
+
+def summarize(log: Log) -> dict:
+    trials = log.trials()
+    rows = []
+    compute, slack, misses = [], [], 0
+    for t in trials:
+        s = t["summary"] or {}
+        rows.append({k: s.get(k) for k in ("trial", "cost", "cost_true", "alpha", "accepted", "sweep_ms",
+                                           "steps", "misses", "aborted", "wall_s")} | {"trial": t["trial"]})
+        for j, m in t["steps"].items():
+            if not m.get("final"):
+                compute.append(m["compute_us"])
+                if m.get("slack_us") is not None:
+                    slack.append(m["slack_us"])
+                misses += bool(m.get("miss"))
+    frames = {"tx": 0, "rx": 0, "errors": 0}
+    ids: dict[str, int] = {}
+    for _, f in log.topic("/can/frame"):
+        frames[f["dir"]] += 1
+        frames["errors"] += bool(f["error"])
+        key = f"0x{f['id']:03X}"
+        ids[key] = ids.get(key, 0) + 1
+    accepted = [r["cost"] for r in rows if r.get("accepted")]
+    events = [(m["kind"], m["text"]) for _, m in log.topic("/session/event")]
+    first = rows[0]["cost"] if rows and rows[0].get("cost") is not None else float("nan")
+    best = min(accepted) if accepted else float("nan")
+    conv = next((r.get("reason") for _, r in log.topic("/trial/summary") if r.get("done")), "")
+    return {"file": str(log.path), "truncated": log.truncated, "trials": rows,
+            "accepted": len(accepted), "first_cost": first, "best_cost": best,
+            "reduction_pct": (1 - best / first) * 100 if first == first and best == best else float("nan"),
+            "stopped": conv or "not finished", "events": events,
+            "compute_us": {"p50": _pct(compute, 50), "p99": _pct(compute, 99),
+                           "max": max(compute) if compute else float("nan"), "steps": len(compute)},
+            "deadline_misses": misses,
+            "slack_us": {"p50": _pct(slack, 50), "min": min(slack) if slack else float("nan")},
+            "frames": frames, "frames_by_id": dict(sorted(ids.items())),
+            "method": log.metadata.get("session", {}).get("method", "?")}
+
+
+def print_summary(s: dict) -> None:
+    print(f"{s['file']}: {s['method']}, {len(s['trials'])} trials ({s['accepted']} accepted)"
+          + ("  [file was cut short: read up to its last complete chunk]" if s["truncated"] else ""))
+    print(f"{'trial':>5} {'cost':>11} {'true cost':>11} {'alpha':>8} {'accepted':>8} {'sweep ms':>9} "
+          f"{'steps':>6} {'misses':>6}")
+    for r in s["trials"]:
+        f = lambda v, fmt: "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
+        print(f"{r['trial']:5d} {f(r.get('cost'), '11.5g')} {f(r.get('cost_true'), '11.5g')} "
+              f"{f(r.get('alpha'), '8.4g')} {str(bool(r.get('accepted'))):>8} {f(r.get('sweep_ms'), '9.1f')} "
+              f"{f(r.get('steps'), '6d')} {f(r.get('misses'), '6d')}")
+    print(f"cost: first {s['first_cost']:.5g}, best {s['best_cost']:.5g} "
+          f"({s['reduction_pct']:.1f} % lower); stopped: {s['stopped']}")
+    c = s["compute_us"]
+    print(f"step compute: p50 {c['p50']:.1f} us, p99 {c['p99']:.1f} us, max {c['max']:.1f} us over "
+          f"{c['steps']} steps; deadline misses {s['deadline_misses']}")
+    fr = s["frames"]
+    print(f"frames: tx {fr['tx']}, rx {fr['rx']}, error frames {fr['errors']}; by id: "
+          + ", ".join(f"{k}: {v}" for k, v in s["frames_by_id"].items()))
+    for kind, text in s["events"]:
+        print(f"event {kind}: {text}")
+
+
+# ---- plots ---------------------------------------------------------------------------------
+
+def _arm_problem(log: Log):
+    import tomllib
+    from harness.config import from_dict
+    cfg = from_dict(tomllib.loads(log.metadata["config"]["toml"]))
+    return cfg, cfg.make_problem()
+
+
+def plot_session(log: Log, out_dir: str | Path) -> list[Path]:
+    """Fig. 3 style: cost per trial; x_E, y_E against the desired path; the three torques
+    with their bounds (trials in grey, the final one in black); step compute histogram."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg, prob = _arm_problem(log)
+    trials = [t for t in log.trials() if t["complete"]]
+    if not trials:
+        raise UserError(f"{log.path}: no completed trial to plot")
+    paths = []
+    truth: dict[int, np.ndarray] = {}
+    for _, m in log.topic("/plant/truth"):
+        truth.setdefault(m["trial"], []).append(m["q"])
+    accepted = [t for t in trials if t["summary"].get("accepted")]
+    final = min(accepted or trials, key=lambda t: t["summary"]["cost"])
+    t_grid = np.arange(prob.N + 1) * prob.dt
+
+    fig, axes = plt.subplots(2, 3, figsize=(13, 7))
+    ax = axes[0, 0]
+    costs = [t["summary"]["cost"] for t in trials]
+    ax.semilogy([t["trial"] for t in trials], costs, "ko-", mfc="none")
+    rej = [t for t in trials if not t["summary"].get("accepted")]
+    ax.semilogy([t["trial"] for t in rej], [t["summary"]["cost"] for t in rej], "rx", label="rejected")
+    ax.set_xlabel("trial")
+    ax.set_ylabel("cost (measured)")
+    ax.set_title("(a) cost per trial")
+    ax.legend(fontsize=8)
+    for col, (i, lab) in enumerate(((0, "x_E [m]"), (1, "y_E [m]")), start=1):
+        ax = axes[0, col]
+        for t in trials:
+            q = np.array(truth[t["trial"]]) if t["trial"] in truth else t["X"][:, :3]
+            ee = prob.kinematics.ee(q)[:, i]
+            tt = t_grid[: len(ee)]
+            if t is final:
+                continue
+            ax.plot(tt, ee, color="0.7", lw=0.8)
+        q = np.array(truth[final["trial"]]) if final["trial"] in truth else final["X"][:, :3]
+        ax.plot(t_grid[: len(q)], prob.kinematics.ee(q)[:, i], "k", lw=2, label="final")
+        ax.plot(t_grid[:-1], prob.r_des[:, i], "k--", lw=1, label="desired")
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel(lab)
+        ax.set_title(f"({'bc'[col - 1]}) end effector {lab[:3]}")
+        ax.legend(fontsize=8)
+    for i in range(3):
+        ax = axes[1, i]
+        for t in trials:
+            if t is not final:
+                ax.plot(t_grid[:-1], t["U"][:, i], color="0.7", lw=0.6)
+        ax.plot(t_grid[:-1], final["U"][:, i], "k", lw=1.5)
+        ax.axhline(prob.hi[i], color="k", ls=":", lw=1)
+        ax.axhline(prob.lo[i], color="k", ls=":", lw=1)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel(f"u{i + 1} [N m]")
+        ax.set_title(f"({'def'[i]}) motor torque {i + 1}")
+    fig.suptitle(f"{log.path.name}: {len(trials)} trials, final cost {final['summary']['cost']:.4g}")
+    fig.tight_layout()
+    p = out / "session.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+
+    comp = [m["compute_us"] for t in trials for m in t["steps"].values() if not m.get("final")]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.hist(comp, bins=100, color="0.3")
+    ax.set_yscale("log")
+    ax.set_xlabel("policy compute per step [us]")
+    ax.set_ylabel("steps")
+    ax.set_title(f"p50 {np.median(comp):.1f} us, p99 {np.percentile(comp, 99):.1f} us, max {max(comp):.0f} us")
+    fig.tight_layout()
+    p = out / "compute_hist.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+    return paths
+
+
+def compare(paths: list[str], plot: str | None = None) -> list[dict]:
+    rows = []
+    finals = []
+    for p in paths:
+        log = open_log(p)
+        s = summarize(log)
+        rows.append({"file": p, "method": s["method"], "trials": len(s["trials"]),
+                     "first": s["first_cost"], "best": s["best_cost"],
+                     "best_true": min((r["cost_true"] for r in s["trials"] if r.get("accepted")
+                                       and r.get("cost_true") is not None), default=float("nan"))})
+        trials = [t for t in log.trials() if t["complete"]]
+        if trials:
+            finals.append((p, s["method"], min(trials, key=lambda t: t["summary"]["cost"]), log))
+    ref = next((r["best"] for r in rows if r["method"] == "ff"), None)
+    print(f"{'file':<40} {'method':>7} {'trials':>6} {'first':>10} {'best':>10} {'best (true)':>11}"
+          + ("  % of FF" if ref else ""))
+    for r in rows:
+        pct = f"  {r['best'] / ref * 100:7.2f}" if ref else ""
+        print(f"{Path(r['file']).name:<40} {r['method']:>7} {r['trials']:>6} {r['first']:10.5g} "
+              f"{r['best']:10.5g} {r['best_true']:11.5g}{pct}")
+    if plot and finals:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        _, prob = _arm_problem(finals[0][3])
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+        t = np.arange(prob.N + 1) * prob.dt
+        for p, meth, tr, _ in finals:
+            ee = prob.kinematics.ee(tr["X"][:, :3])
+            for i in range(2):
+                axes[i].plot(t, ee[:, i], label=f"{meth} ({Path(p).stem})")
+        for i in range(2):
+            axes[i].plot(t[:-1], prob.r_des[:, i], "k--", label="desired")
+            axes[i].set_xlabel("t [s]")
+            axes[i].set_ylabel("xy"[i] + "_E [m]")
+            axes[i].legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(plot, dpi=110)
+        plt.close(fig)
+        print(f"wrote {plot}")
+    return rows
+
+
+def export(path: str, fmt: str, out: str | None = None) -> Path:
+    """The CAN traffic of a log as BLF, ASC or candump .log, through python-can's writers."""
+    import can
+
+    writers = {"blf": can.BLFWriter, "asc": can.ASCWriter, "log": can.CanutilsLogWriter}
+    if fmt not in writers:
+        raise UserError(f"--format {fmt!r}: expected one of blf, asc, log")
+    log = open_log(path)
+    frames = log.topic("/can/frame")
+    if not frames:
+        raise UserError(f"{path}: no CAN frames in this log")
+    dest = Path(out) if out else Path(path).with_suffix(f".{fmt}")
+    writer = writers[fmt](str(dest))
+    try:
+        for t, f in sorted(frames, key=lambda tf: tf[0]):
+            writer.on_message_received(can.Message(
+                timestamp=t / 1e9, arbitration_id=f["id"], is_extended_id=f["extended"],
+                dlc=f["dlc"], data=bytes(f["data"]), is_error_frame=f["error"], is_rx=f["dir"] == "rx",
+                channel=0))
+    finally:
+        writer.stop()
+    return dest

@@ -1,0 +1,269 @@
+"""A session: the iteration of Algorithm 2 (or one baseline trial) over the wire, logged.
+
+    session = Session(config)             # or Session.resume("logs/RUN.mcap")
+    result = session.run()                # trials until the method is done
+
+Per trial: the method gives a policy (HIL-OC runs its offline sweep here, along the trial
+just measured, while the drives are disabled: its duration is logged), the wire runs the
+trial (plant reset to x0, drives enabled, SYNC-driven loop, drives disabled), the method
+accepts or rejects it, and the whole trial goes to the MCAP writer.
+
+Resume: the log holds every completed trial's measured states and applied controls at
+full precision (JSON floats round-trip exactly), and the method is deterministic given
+them, so `Session.resume` replays them through a fresh method and continues with the next
+trial, writing a new file that holds the old trials and the new ones. Interruption (Ctrl-C,
+SIGTERM, an exception): the drives are disabled by the controller node, the event is
+logged and the file is closed, so it holds every completed trial.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import hashlib
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from harness.config import Config, from_dict
+from harness.mcap_log import McapLog, stamp
+from harness.trial import Wire, run_trial
+from plants.errors import UserError
+
+
+class SessionAborted(RuntimeError):
+    """A trial was aborted by the wire (fault, missing readings): the session stops."""
+
+
+# ---- methods -------------------------------------------------------------------------
+
+def _alg1_cached(config: Config, problem, model, cache_dir: Path):
+    """Algorithm 1 on the model (minutes on the arm): computed once per model and task."""
+    from controller.baselines import Alg1Result, algorithm1
+    from controller.sweep import Linearization
+
+    key = hashlib.sha256(json.dumps({"task": config.as_dict()["task"], "model": config.as_dict()["model"],
+                                     "hessian": config.method.hessian,
+                                     "iters": config.method.alg1_max_iter}, sort_keys=True).encode()).hexdigest()[:16]
+    path = cache_dir / f"alg1-{key}.npz"
+    if path.is_file():
+        z = np.load(path)
+        U, X = z["U"], z["X"]
+        sweep = Linearization(problem, model, X, U, config.method.hessian).decoupled(np.zeros_like(U))
+        return Alg1Result(U, X, float(z["cost"]), int(z["iterations"]), str(z["status"]), sweep)
+    sol = algorithm1(problem, model, hessian=config.method.hessian, max_iter=config.method.alg1_max_iter)
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    np.savez(path, U=sol.U, X=sol.X, cost=sol.cost, iterations=sol.iterations, status=sol.status)
+    return sol
+
+
+def build_method(config: Config, problem, model, cache_dir: Path):
+    from controller.baselines import FB, FF, RTIMPC
+    from controller.hiloc import HILOC
+
+    name = config.method.name
+    if name == "hiloc":
+        return HILOC(problem, model, settings=config.hiloc_settings())
+    sol = _alg1_cached(config, problem, model, cache_dir)
+    if name == "ff":
+        return FF(problem, sol)
+    if name == "fb":
+        return FB(problem, sol)
+    return RTIMPC(problem, model, sol.U, every=config.method.rti_every, hessian=config.method.hessian)
+
+
+# ---- reading a session's trials back -----------------------------------------------
+
+def read_session(path: str | Path):
+    """(config, log) of a session log."""
+    from harness.analyze import open_log
+
+    log = open_log(path)
+    cfg_toml = log.metadata.get("config", {}).get("toml")
+    if not cfg_toml:
+        raise UserError(f"{path}: not a hil-oc session log (no config metadata)")
+    import tomllib
+    return from_dict(tomllib.loads(cfg_toml)), log
+
+
+@dataclass
+class SessionResult:
+    path: Path
+    outcomes: list
+    done: bool
+    reason: str
+    best_cost: float
+    interrupted: bool = False
+
+
+@dataclass
+class Session:
+    config: Config
+    path: Path | None = None
+    out: object = print
+    replay: list = field(default_factory=list)   # completed trials to replay (resume)
+    resumed_from: Path | None = None
+    old_log: object = None
+
+    @classmethod
+    def resume(cls, log_path: str | Path, out=print) -> "Session":
+        log_path = Path(log_path)
+        config, log = read_session(log_path)
+        complete = []
+        for t in log.trials():   # the completed prefix; anything after a cut is redone
+            if not t["complete"]:
+                break
+            complete.append(t)
+        stem = log_path.stem.split(".r")[0]
+        k = 1
+        while (log_path.with_name(f"{stem}.r{k}.mcap")).exists():
+            k += 1
+        return cls(config, log_path.with_name(f"{stem}.r{k}.mcap"), out, complete, log_path, log)
+
+    def _default_path(self) -> Path:
+        o = self.config.output
+        name = o.name or time.strftime(f"%Y%m%d-%H%M%S-{self.config.method.name}")
+        return Path(o.dir) / f"{name}.mcap"
+
+    def run(self) -> SessionResult:
+        cfg = self.config
+        problem = cfg.make_problem()
+        model = cfg.make_model()
+        path = self.path or self._default_path()
+        cache = Path(cfg.output.dir) / ".cache"
+        if cfg.method.name != "hiloc":
+            self.out(f"{cfg.method.name.upper()}: Algorithm 1 on the model (cached in {cache}) ...")
+        t = time.perf_counter()
+        method = build_method(cfg, problem, model, cache)
+        offline_s = time.perf_counter() - t
+        for tr in self.replay:   # resume: the same decisions from the same measurements
+            method.finish_trial(tr["X"], tr["U"])
+        from fmus.build import ensure_fmu
+        fmu_path = Path(cfg.plant.fmu) if cfg.plant.fmu else ensure_fmu()
+        import zipfile
+        with zipfile.ZipFile(fmu_path) as z:
+            md = z.read("modelDescription.xml")
+        log = McapLog(path, cfg.to_toml(), {"method": cfg.method.name, "bus": cfg.wire.bus,
+                                             "resumed_from": self.resumed_from or "",
+                                             "started": time.strftime("%Y-%m-%dT%H:%M:%S")}, md)
+        now = time.time_ns()
+        log.put("/session/event", now, {"timestamp": stamp(now), "kind": "start",
+                                        "text": f"{cfg.method.name} on {cfg.wire.bus}, offline {offline_s:.1f} s"})
+        if self.old_log is not None:
+            keep = {t["trial"] for t in self.replay}
+            for topic, t_ns, raw in self.old_log.raw:
+                if topic == "/session/event" or json.loads(raw).get("trial") in keep:
+                    log.put_raw(topic, t_ns, raw)
+        if self.replay:
+            now = time.time_ns()
+            log.put("/session/event", now, {"timestamp": stamp(now), "kind": "resume",
+                                            "text": f"replayed {len(self.replay)} trials from {self.resumed_from}"})
+        interrupted = False
+        old_term = signal.getsignal(signal.SIGTERM)
+
+        def on_term(signum, frame):
+            raise KeyboardInterrupt
+
+        if threading_main():
+            signal.signal(signal.SIGTERM, on_term)
+        wire = None
+        try:
+            wire = Wire.open(cfg)
+            self.out(f"session {path} ({cfg.method.name}, {cfg.wire.bus}, {cfg.wire.timing}, "
+                     f"{problem.N} steps of {problem.dt * 1e3:g} ms)")
+            while not method.done:
+                self._one_trial(method, wire, problem, log)
+        except KeyboardInterrupt:
+            interrupted = True
+            now = time.time_ns()
+            log.put("/session/event", now, {"timestamp": stamp(now), "kind": "interrupted",
+                                            "text": f"interrupted during trial {len(method.outcomes)}; "
+                                                    "drives disabled"})
+            self.out("interrupted: drives disabled, log closed")
+        except SessionAborted as exc:
+            now = time.time_ns()
+            log.put("/session/event", now, {"timestamp": stamp(now), "kind": "aborted", "text": str(exc)})
+            self.out(f"aborted: {exc}")
+            raise UserError(f"session aborted: {exc} (log: {path})") from None
+        finally:
+            try:
+                if wire is not None:
+                    wire.close()
+            finally:
+                now = time.time_ns()
+                log.put("/session/event", now, {"timestamp": stamp(now), "kind": "finish",
+                                                "text": getattr(method, "reason", "")})
+                log.close()
+                if threading_main():
+                    signal.signal(signal.SIGTERM, old_term)
+        best = min((o.cost for o in method.outcomes if o.accepted), default=float("nan"))
+        return SessionResult(path, method.outcomes, method.done, getattr(method, "reason", ""), best,
+                             interrupted)
+
+    def _one_trial(self, method, wire, problem, log) -> None:
+        t = time.perf_counter()
+        policy = method.next_policy()
+        sweep_ms = (time.perf_counter() - t) * 1e3
+        x_ref = getattr(method, "X_ref", None)
+        x_ref = None if x_ref is None or not hasattr(policy, "dU") else x_ref
+        trial_index = len(method.outcomes)
+        data = run_trial(wire, policy, problem)
+        rec = data.record
+        if rec.aborted:
+            self._log_trial(log, trial_index, data, policy, x_ref, None, sweep_ms, method, problem)
+            raise SessionAborted(f"trial {trial_index}: {rec.abort_reason}")
+        outcome = method.finish_trial(rec.x, rec.u)
+        self._log_trial(log, trial_index, data, policy, x_ref, outcome, sweep_ms, method, problem)
+        log.flush()
+
+    def _log_trial(self, log, trial, data, policy, x_ref, outcome, sweep_ms, method, problem):
+        rec = data.record
+        truth = _truth(data.truth, problem)
+        n = rec.steps_done
+        comp = rec.compute[:n] * 1e6 if n else np.zeros(1)
+        cost_true = float(problem.cost(truth["x"], rec.u)) if truth is not None and outcome else float("nan")
+        summary = {"trial": trial, "method": getattr(method, "name", "?"),
+                   "cost": outcome.cost if outcome else float("nan"), "cost_true": cost_true,
+                   "alpha": outcome.alpha if outcome else float("nan"),
+                   "accepted": bool(outcome.accepted) if outcome else False,
+                   "du_sum": outcome.du_sum if outcome else float("nan"),
+                   "cost_change": outcome.cost_change if outcome else float("nan"),
+                   "sweep_ms": sweep_ms, "steps": int(n), "wall_s": data.wall_s,
+                   "aborted": bool(rec.aborted), "abort_reason": rec.abort_reason or "",
+                   "misses": int(np.count_nonzero(rec.miss[:n])),
+                   "compute_p50_us": float(np.median(comp)), "compute_p99_us": float(np.percentile(comp, 99)),
+                   "compute_max_us": float(comp.max()),
+                   "frames_tx": dict(rec.frames_tx), "frames_rx": dict(rec.frames_rx),
+                   "done": bool(method.done), "reason": getattr(method, "reason", "")}
+        bundle = {"trial": trial, "t0_ns": data.t0_ns, "t0_perf": data.t0_perf, "frames": data.frames,
+                  "x": rec.x, "x_ref": x_ref, "u": rec.u_policy, "u_sent": rec.u,
+                  "du": getattr(policy, "dU", None), "compute": rec.compute, "slack": rec.slack,
+                  "miss": rec.miss, "t_meas": rec.t_meas, "enc_raw": rec.enc_raw,
+                  "enc_valid": rec.enc_valid, "truth": truth}
+        log.put_trial(bundle)
+        t_end = data.t0_ns + int(data.wall_s * 1e9)
+        summary["timestamp"] = stamp(t_end)
+        log.put("/trial/summary", t_end, summary)
+        if outcome is not None:
+            flag = "accepted" if outcome.accepted else "REJECTED"
+            true_txt = f" (true {cost_true:.5g})" if cost_true == cost_true else ""
+            self.out(f"trial {trial:3d}  cost {outcome.cost:10.5g}{true_txt}  alpha {outcome.alpha:7.4g}  "
+                     f"{flag:8s}  sweep {sweep_ms:6.1f} ms  step p50 {summary['compute_p50_us']:5.1f} us "
+                     f"p99 {summary['compute_p99_us']:6.1f} us  misses {summary['misses']}  {data.wall_s:5.2f} s")
+
+
+def _truth(truth: dict | None, problem) -> dict | None:
+    if truth is None or len(truth.get("x", ())) == 0:
+        return None
+    x = np.asarray(truth["x"], float)[: problem.N + 1]
+    if len(x) < problem.N + 1:
+        return None
+    ee = problem.kinematics.ee(x[:, :3])
+    return {"x": x, "q": x[:, :3], "qd": x[:, 3:], "x_E": ee[:, 0], "y_E": ee[:, 1]}
+
+
+def threading_main() -> bool:
+    import threading
+    return threading.current_thread() is threading.main_thread()
