@@ -136,10 +136,10 @@ def register(sub) -> None:
 def _run(args):
     from harness.session import Session
     if args.resume:
-        if args.config or args.set:
+        if args.config or args.set or args.method or args.bus or args.param:
             raise UserError("--resume: the session continues with the configuration in its log; "
-                            "drop --config/--set")
-        session = Session.resume(args.resume)
+                            "only --trials may raise its trial budget")
+        session = Session.resume(args.resume, max_trials=args.trials)
         print(f"resuming {args.resume}: {len(session.replay)} completed trials replayed")
     else:
         session = Session(load_config(args))

@@ -108,9 +108,12 @@ class Session:
     old_log: object = None
 
     @classmethod
-    def resume(cls, log_path: str | Path, out=print) -> "Session":
+    def resume(cls, log_path: str | Path, out=print, max_trials: int | None = None) -> "Session":
+        """Continue the session of `log_path` (with a larger trial budget if given)."""
         log_path = Path(log_path)
         config, log = read_session(log_path)
+        if max_trials is not None:
+            config = config.with_overrides(method={"max_trials": max_trials})
         complete = []
         for t in log.trials():   # the completed prefix; anything after a cut is redone
             if not t["complete"]:
@@ -177,6 +180,13 @@ class Session:
                 self._one_trial(method, wire, problem, log)
         except KeyboardInterrupt:
             interrupted = True
+            if wire is not None:  # the partial trial's frames, the safe-state commands among them
+                k = len(method.outcomes)
+                for (ts, d, cid, ext, dlc, data, err) in wire.frames.take():
+                    t = int(ts * 1e9)
+                    log.put("/can/frame", t, {"timestamp": stamp(t), "trial": k, "dir": d, "id": cid,
+                                              "extended": ext, "dlc": dlc, "data": list(data),
+                                              "error": err})
             now = time.time_ns()
             log.put("/session/event", now, {"timestamp": stamp(now), "kind": "interrupted",
                                             "text": f"interrupted during trial {len(method.outcomes)}; "
