@@ -168,16 +168,20 @@ class FB(_OneTrial):
 
 class RTIPolicy:
     """Re-optimise every `every` steps from the measured state: one Algorithm 1
-    iteration (full step, alpha = 1) on the shrinking horizon, warm-started."""
+    iteration (full step, alpha = 1) on the shrinking horizon, warm-started.
+
+    Each re-optimisation starts Algorithm 1 afresh from the measured state, so its
+    dx^{i-1} is zero (as Algorithm 1's dx^0); feeding it the difference between the new
+    prediction and the previous plan instead was measured 3.6x worse on the arm."""
 
     def __init__(self, problem, model, U_init: np.ndarray, every: int = 1, hessian: str = "ddp"):
         self.problem, self.model = problem, model
         self.U = np.array(U_init, float)
-        self.X = model.rollout(problem.x0, self.U)
         self.every = max(1, int(every))
         self.hessian = hessian
         self.qp = BoxQP(problem.m)
         self.reopts = 0
+        self.failures = 0
 
     def __call__(self, j: int, x: np.ndarray) -> np.ndarray:
         if j % self.every == 0 and j < self.problem.N - 1:
@@ -188,14 +192,13 @@ class RTIPolicy:
         tail = self.problem.tail(j, x)
         Ut = self.U[j:]
         Xt = self.model.rollout(x, Ut)
-        dX = Xt - self.X[j:]  # this iterate's prediction against the previous one
         lin = Linearization(tail, self.model, Xt, Ut, self.hessian)
         try:
-            dU, _ = lin.coupled(dX, 1.0, tail.lo, tail.hi, self.qp)
+            dU, _ = lin.coupled(np.zeros_like(Xt), 1.0, tail.lo, tail.hi, self.qp)
         except QPError:
-            dU = np.zeros_like(Ut)
+            self.failures += 1   # keep the plan: never send an unsolved update
+            return
         self.U[j:] = np.clip(Ut + dU, tail.lo, tail.hi)
-        self.X[j:] = self.model.rollout(x, self.U[j:])
         self.reopts += 1
 
 

@@ -94,7 +94,7 @@ class BoxQP:
         z, _, flag, _ = model.solve()
         if flag < 1:
             raise QPError(f"daqp failed with exit flag {flag}")
-        return z
+        return np.clip(z, lo, hi, out=z)  # daqp meets bounds to its tolerance; the box is hard
 
 
 def solve_box_qp(H: np.ndarray, f: np.ndarray, lo: np.ndarray, hi: np.ndarray,

@@ -124,6 +124,20 @@ def register(sub) -> None:
     lqr.add_argument("--json", default=None, metavar="FILE", help="write every number as JSON")
     lqr.set_defaults(func=_bench_lqr)
 
+    arm = bsub.add_parser("arm", help="Section VI: HIL-OC, FF, FB, RTI and the ideal optimum on the FMU arm",
+                          description="Every method as a logged session over the virtual bus against the FMU "
+                                      "with the inexact NOMINAL model; costs from the ground truth, FF = 100 %.")
+    arm.add_argument("--trials", type=int, default=30, help="HIL-OC trial budget (default 30)")
+    arm.add_argument("--sensing", dest="columns", default="ideal,encoders",
+                     help="columns: ideal, encoders (default both)")
+    arm.add_argument("--no-rti", action="store_true", help="skip RTI-MPC (the slowest, minutes per trial)")
+    arm.add_argument("--config", metavar="FILE", help="base configuration (default: the built-in one)")
+    arm.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override one field")
+    arm.add_argument("--out", default="logs/bench-arm", help="folder for the sessions' logs")
+    arm.add_argument("--json", default=None, metavar="FILE", help="write every number as JSON")
+    arm.add_argument("--plot", default=None, metavar="FILE.png", help="bar chart and cost per trial")
+    arm.set_defaults(func=_bench_arm)
+
     tim = bsub.add_parser("timing", help="online step, offline sweep and MPC step timings",
                           description="Medians and p99 of HIL-OC's online step (m = 3 arm, m = 20 cLQR), "
                                       "its offline sweep (arm n = 6, N = 4000; cLQR n = 20, N = 50) and "
@@ -192,6 +206,11 @@ def _export(args):
 def _bench_lqr(args):
     from harness.bench import cmd_bench_lqr
     return cmd_bench_lqr(args)
+
+
+def _bench_arm(args):
+    from harness.arm_bench import cmd
+    return cmd(args)
 
 
 def _bench_timing(args):

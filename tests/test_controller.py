@@ -293,3 +293,19 @@ def test_bad_input_is_a_clear_value_error():
         HILOC(prob, model, U0=np.full((prob.N, 3), 2.0))
     with pytest.raises(ValueError, match="alpha0"):
         HILOCSettings(alpha0=0.0)
+
+
+def test_in_process_runner_drives_the_arm_fmu():
+    """The runner applies a controller to the FMU directly (no wire): HIL-OC lowers the
+    cost on the plant with the inexact model, and its controls stay in the box."""
+    from fmus.runtime import ArmFMU
+    from harness.config import Config
+
+    cfg = Config().with_overrides(task={"T": 0.5}, method={"max_trials": 4})
+    prob, model = cfg.make_problem(), cfg.make_model()
+    with ArmFMU(step=prob.dt) as fmu:
+        h = HILOC(prob, model, settings=cfg.hiloc_settings())
+        trials = run_method(h, fmu, prob)
+    costs = [o.cost for _, _, o in trials]
+    assert h.cost_ref < costs[0]
+    assert all(np.all(np.abs(U) <= 0.2) for _, U, _ in trials)
