@@ -1,0 +1,279 @@
+"""Wire benchmarks: `python -m can_bridge.bench [codec|wire|realtime|estimator|all] [--bus SPEC]`.
+
+    codec      encode + decode of every hot-path frame: struct codec vs cantools (per frame)
+    wire       lockstep closed loop, per step: with a null plant (no FMU; the per-step wire
+               overhead = decode + encode + send + receive at both ends, context switches
+               included) and with the FMU (closed-loop steps per second); a trivial policy
+    realtime   SYNC at 1 kHz for --seconds (default 10) with the PD demo: deadline misses,
+               SYNC period error p50/p99/max, slack, plant answer latency
+    estimator  velocity-estimate error against the FMU's true qd (in-process ground truth)
+               during the PD demo, for several estimators and bandwidths
+
+For a bus other than virtual the plant runs as a separate process (`hil plant`), as it
+would in a HIL set-up; on vcan0 inside the UML guest:
+
+    ../shared/uml-vcan/run-in-uml-vcan.sh .venv/bin/python -m can_bridge.bench all --bus socketcan:vcan0
+
+Results print as a table and, with --json, as JSON. No assertions: this machine is
+shared and noisy; compare ratios and orders of magnitude.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from typing import Optional
+
+import numpy as np
+
+
+class NullPlant:
+    """A plant without physics (x stays where it is): isolates the wire's cost."""
+
+    def __init__(self, step: float = 1e-3) -> None:
+        self.step_size = step
+        self.time = 0.0
+        self.x = np.zeros(6)
+
+    def reset(self, x0=None):
+        self.x = np.zeros(6) if x0 is None else np.asarray(x0, dtype=float).copy()
+        self.time = 0.0
+        return self.x.copy()
+
+    def step(self, tau):
+        self.time += self.step_size
+        return self.x.copy()
+
+    def close(self) -> None:
+        pass
+
+
+def bench_codec(n: int = 20000) -> dict:
+    import cantools
+    from importlib import resources
+    from can_bridge import codec
+
+    db = cantools.database.load_file(str(resources.files("can_bridge") / "arm.dbc"))
+    rp = db.get_message_by_frame_id(codec.DRIVE_RPDO_IDS[0])
+    en = db.get_message_by_frame_id(codec.ENCODER_IDS[0])
+    tp = db.get_message_by_frame_id(codec.DRIVE_TPDO_IDS[0])
+    word = codec.ssi_word(1234)
+    enc = codec.encode_encoder(word, 7)
+    rpdo = codec.encode_rpdo(0x0F, 1234)
+    tpdo = codec.encode_tpdo(0x1237, -50)
+    sig_enc = en.decode(enc)
+
+    def per(fn) -> float:
+        t = time.perf_counter()
+        for _ in range(n):
+            fn()
+        return (time.perf_counter() - t) / n * 1e6
+
+    out = {
+        "struct_encode_rpdo_us": per(lambda: codec.encode_rpdo(0x0F, 1234)),
+        "cantools_encode_rpdo_us": per(lambda: rp.encode({"Controlword": 0x0F,
+                                                          "TargetTorque": 1234})),
+        "struct_decode_encoder_us": per(lambda: codec.decode_encoder(enc)),
+        "cantools_decode_encoder_us": per(lambda: en.decode(enc)),
+        "struct_decode_tpdo_us": per(lambda: codec.decode_tpdo(tpdo)),
+        "cantools_decode_tpdo_us": per(lambda: tp.decode(tpdo)),
+        "struct_encode_encoder_us": per(lambda: codec.encode_encoder(codec.ssi_word(1234), 7)),
+        "cantools_encode_encoder_us": per(lambda: en.encode(sig_enc)),
+    }
+    _ = rpdo
+    for truth in (False, True):
+        key = "bus_bits_per_step" + ("_with_truth" if truth else "")
+        out[key] = {"nominal": codec.step_bits(truth), "worst_stuffing": codec.step_bits(truth, True)}
+    out["bus_load_at_1kHz_1Mbit"] = {k: v / 1000 for k, v in out["bus_bits_per_step"].items()}
+    return out
+
+
+class _Setup:
+    """A plant (thread on virtual, process otherwise) and a connected controller."""
+
+    def __init__(self, bus: str, period: float = 1e-3, null: bool = False,
+                 truth: bool = False, **ctl_kw) -> None:
+        from can_bridge.bus import parse_spec
+        from can_bridge.controller_node import ControllerNode
+        from can_bridge.demo import X0
+
+        self.spec = parse_spec(bus)
+        self.plant = self.proc = None
+        if self.spec.is_virtual:
+            from can_bridge.plant_node import PlantNode
+            self.plant = PlantNode(bus, plant=NullPlant(period) if null else None, x0=X0,
+                                   period=period, rpdo_timeout=100000).start()
+        else:
+            from can_bridge.cli import start_plant_process
+            # timing is measured here, not the watchdogs: a host hiccup of > 10 periods
+            # would otherwise fault the drives (RPDO timeout) and end the measurement
+            extra = ["--rpdo-timeout", "100000"] + (["--null-plant"] if null else [])
+            self.proc = start_plant_process(bus, period, extra)
+        self.ctl = ControllerNode(bus, period=period, **ctl_kw)
+        try:
+            self.ctl.connect(timeout=30.0)
+            self.ctl.reset_plant(X0)
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        from can_bridge.cli import stop_plant_process
+        self.ctl.close() if hasattr(self, "ctl") else None
+        if self.plant is not None:
+            self.plant.close()
+        if self.proc is not None:
+            stop_plant_process(self.proc)
+
+
+def _pcts(a: np.ndarray, scale: float = 1e6) -> dict:
+    a = a[np.isfinite(a)]
+    if not len(a):
+        return {}
+    return {"p50": float(np.percentile(a, 50) * scale), "p99": float(np.percentile(a, 99) * scale),
+            "max": float(a.max() * scale)}
+
+
+def bench_wire(bus: str, n: int = 3000) -> dict:
+    from can_bridge.demo import X0
+
+    zero = np.zeros(3)
+
+    def policy(j, x):
+        return zero
+
+    out = {"bus": bus}
+    for label, null in (("null_plant", True), ("fmu", False)):
+        s = _Setup(bus, null=null)
+        try:
+            s.ctl.run(policy, 200, x0_hint=X0)      # warm-up
+            s.ctl.reset_plant(X0)
+            t = time.perf_counter()
+            rec = s.ctl.run(policy, n, x0_hint=X0, enable=True)
+            wall = time.perf_counter() - t
+        finally:
+            s.close()
+        dt = np.diff(rec.t_sync)
+        out[label] = {"steps": n, "aborted": rec.aborted, "wall_s": wall,
+                      "steps_per_s": float(1.0 / np.median(dt)),
+                      "mean_steps_per_s": float(n / (rec.t_sync[-1] - rec.t_sync[0])),
+                      "step_us": _pcts(dt),
+                      "answer_latency_us": _pcts(rec.t_meas - rec.t_sync)}
+    out["wire_overhead_per_step_us"] = out["null_plant"]["step_us"]["p50"]
+    return out
+
+
+def bench_realtime(bus: str, seconds: float = 10.0, period: float = 1e-3) -> dict:
+    from can_bridge.demo import PDStep, X0
+
+    s = _Setup(bus, period=period, timing="realtime", max_missed=100000)
+    try:
+        n = int(round(seconds / period))
+        rec = s.ctl.run(PDStep(period), n, x0_hint=X0)
+    finally:
+        s.close()
+    pe = rec.period_error
+    late = rec.sync_lateness
+    return {"bus": bus, "period_s": period, "steps": n, "aborted": rec.aborted,
+            "abort_reason": rec.abort_reason, "deadline_misses": int(rec.miss.sum()),
+            "miss_reasons": rec.summary()["miss_reasons"],
+            "miss_steps_first_20": np.nonzero(rec.miss)[0][:20].tolist(),
+            "sync_period_error_us": _pcts(np.abs(pe)),
+            "sync_lateness_us": _pcts(late),
+            "slack_us": _pcts(rec.slack),
+            "answer_latency_us": _pcts(rec.t_meas - rec.t_sync),
+            "frames_rx": rec.frames_rx, "frames_tx": rec.frames_tx}
+
+
+def bench_estimator(seconds: float = 4.0, period: float = 1e-3) -> dict:
+    """Velocity error vs the FMU's true qd (in-process ground truth, virtual bus).
+
+    The torque sequence is fixed first (the PD demo closed around ideal sensing), then
+    replayed open loop for every estimator, so each sees the same true trajectory and
+    the error is the estimator's alone (in closed loop a laggy estimate also changes the
+    trajectory). Reported: RMS and max |qd_est - qd_true| over the run, during the step
+    response (0.5-1.5 s, lag dominates) and while settling (2-4 s, quantisation noise
+    dominates); holding x0 at rest the counts are constant and the error is 0."""
+    from can_bridge.controller_node import ControllerNode
+    from can_bridge.demo import PDStep, X0
+    from can_bridge.plant_node import PlantNode, TruthRecorder
+
+    n = int(round(seconds / period))
+    configs = [("alpha-beta", 20.0), ("alpha-beta", 50.0), ("alpha-beta", 80.0),
+               ("lowpass", 20.0), ("lowpass", 40.0), ("diff", 0.0)]
+    channel = f"virtual:bench-est-{time.monotonic_ns()}"
+    plant = PlantNode(channel, x0=X0, period=period).start()
+    truth = TruthRecorder(plant)
+    rows = []
+    try:
+        with ControllerNode(channel, period=period, sensing="ideal") as ctl:
+            ctl.connect()
+            ctl.reset_plant(X0)
+            ref = ctl.run(PDStep(period), n, x0_hint=X0)
+            ctl.configure_bench(truth_stream=False)
+        u = ref.u.copy()
+        truth.take()
+        for name, bw in configs:
+            with ControllerNode(channel, period=period, estimator=name,
+                                bandwidth=bw or 40.0) as ctl:
+                ctl.connect()
+                ctl.reset_plant(X0)
+                truth.take()
+                rec = ctl.run(lambda j, x: u[j], n, x0_hint=X0)
+            gt = truth.take()["x"]
+            e_qd = rec.x[:, 3:] - gt[:, 3:]
+            e_q = rec.x[:, :3] - gt[:, :3]
+            slow = slice(int(2.0 / period), n + 1)               # settling, slow motion
+            move = slice(int(0.5 / period), int(1.5 / period))    # the step response
+            rows.append({
+                "estimator": name, "bandwidth_hz": bw, "aborted": rec.aborted,
+                "qd_rms_rad_s": np.sqrt(np.mean(e_qd ** 2, axis=0)).round(4).tolist(),
+                "qd_rms_moving_rad_s": np.sqrt(np.mean(e_qd[move] ** 2, axis=0)).round(4).tolist(),
+                "qd_rms_slow_rad_s": np.sqrt(np.mean(e_qd[slow] ** 2, axis=0)).round(4).tolist(),
+                "qd_max_rad_s": np.abs(e_qd).max(axis=0).round(4).tolist(),
+                "q_rms_rad": np.sqrt(np.mean(e_q ** 2, axis=0)).round(6).tolist()})
+        peak = np.abs(gt[:, 3:]).max(axis=0).round(3).tolist()
+    finally:
+        truth.close()
+        plant.close()
+    return {"seconds": seconds, "true_qd_peak_rad_s": peak, "rows": rows}
+
+
+def _print(title: str, d: dict) -> None:
+    print(f"== {title}")
+    print(json.dumps(d, indent=1, default=str))
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m can_bridge.bench", description=__doc__.split("\n")[0])
+    p.add_argument("what", nargs="?", default="all",
+                   choices=("codec", "wire", "realtime", "estimator", "all"))
+    p.add_argument("--bus", default="virtual")
+    p.add_argument("--steps", type=int, default=3000, help="steps of the lockstep benchmark")
+    p.add_argument("--seconds", type=float, default=10.0, help="length of the real-time run")
+    p.add_argument("--sched", choices=("default", "batch"), default="default",
+                   help="scheduling policy of both processes (see can_bridge.bus.set_scheduling)")
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    from can_bridge.bus import set_scheduling
+    set_scheduling(args.sched)
+    results = {}
+    if args.what in ("codec", "all"):
+        results["codec"] = bench_codec()
+    if args.what in ("wire", "all"):
+        results["wire"] = bench_wire(args.bus, args.steps)
+    if args.what in ("realtime", "all"):
+        results["realtime"] = bench_realtime(args.bus, args.seconds)
+    if args.what in ("estimator", "all") and args.bus == "virtual":
+        results["estimator"] = bench_estimator()
+    if args.json:
+        print(json.dumps(results, indent=1, default=str))
+    else:
+        for k, v in results.items():
+            _print(k, v)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

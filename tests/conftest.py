@@ -1,0 +1,69 @@
+"""Shared test configuration: the `vcan` marker's skip rule and fixtures of the wire.
+
+Tests marked `vcan` need a real SocketCAN vcan0. This kernel has none; run them inside
+the User-Mode-Linux guest:
+
+    ../shared/uml-vcan/run-in-uml-vcan.sh .venv/bin/python -m pytest --color=no -m vcan tests/
+
+Elsewhere they are skipped with that reason.
+"""
+from __future__ import annotations
+
+import itertools
+import os
+
+import pytest
+
+_VCAN = os.environ.get("HIL_VCAN", "vcan0")
+_counter = itertools.count()
+
+
+def _vcan_reason() -> str | None:
+    from can_bridge.bus import vcan_available
+
+    if vcan_available(_VCAN):
+        return None
+    return (f"no SocketCAN interface {_VCAN} on this machine; run inside "
+            "../shared/uml-vcan/run-in-uml-vcan.sh")
+
+
+def pytest_collection_modifyitems(config, items):
+    vcan_items = [i for i in items if i.get_closest_marker("vcan")]
+    if not vcan_items:
+        return
+    reason = _vcan_reason()
+    if reason is None:
+        return
+    skip = pytest.mark.skip(reason=reason)
+    for item in vcan_items:
+        item.add_marker(skip)
+
+
+@pytest.fixture
+def vcan_channel() -> str:
+    return _VCAN
+
+
+@pytest.fixture
+def virtual_bus() -> str:
+    """A virtual bus spec of its own for each test (no cross-talk between tests)."""
+    return f"virtual:test-{os.getpid()}-{next(_counter)}"
+
+
+@pytest.fixture
+def wire(virtual_bus):
+    """A stand-in plant (thread) and a connected controller on a private virtual bus,
+    the FMU reset to the demo's x0. Yields (plant, controller, bus spec)."""
+    from can_bridge.controller_node import ControllerNode
+    from can_bridge.demo import X0
+    from can_bridge.plant_node import PlantNode
+
+    plant = PlantNode(virtual_bus, x0=X0).start()
+    ctl = ControllerNode(virtual_bus)
+    try:
+        ctl.connect(timeout=5.0)
+        ctl.reset_plant(X0)
+        yield plant, ctl, virtual_bus
+    finally:
+        ctl.close()
+        plant.close()
