@@ -138,6 +138,12 @@ def register(sub) -> None:
     arm.add_argument("--plot", default=None, metavar="FILE.png", help="bar chart and cost per trial")
     arm.set_defaults(func=_bench_arm)
 
+    wire = bsub.add_parser("wire", help="CAN wire benchmarks: codec, lockstep wire overhead, real-time jitter",
+                           description="Forwards to python -m can_bridge.bench: WHAT in codec, wire, realtime, "
+                                       "estimator, all; --bus, --steps, --seconds, --sched, --json.")
+    wire.add_argument("rest", nargs="*", metavar="ARG", help="arguments of can_bridge.bench (see -- --help)")
+    wire.set_defaults(func=_bench_wire)
+
     tim = bsub.add_parser("timing", help="online step, offline sweep and MPC step timings",
                           description="Medians and p99 of HIL-OC's online step (m = 3 arm, m = 20 cLQR), "
                                       "its offline sweep (arm n = 6, N = 4000; cLQR n = 20, N = 50) and "
@@ -211,6 +217,11 @@ def _bench_lqr(args):
 def _bench_arm(args):
     from harness.arm_bench import cmd
     return cmd(args)
+
+
+def _bench_wire(args):
+    from can_bridge.bench import main
+    return main(args.rest)
 
 
 def _bench_timing(args):

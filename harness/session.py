@@ -226,6 +226,8 @@ class Session:
             raise SessionAborted(f"trial {trial_index}: {rec.abort_reason}")
         outcome = method.finish_trial(rec.x, rec.u)
         self._log_trial(log, trial_index, data, policy, x_ref, outcome, sweep_ms, method, problem)
+        # wait for the writer: encoding alongside the sweep or the next trial would compete
+        # for the interpreter (measured: sweep 20 ms -> 800 ms) and distort their timing
         log.flush()
 
     def _log_trial(self, log, trial, data, policy, x_ref, outcome, sweep_ms, method, problem):
