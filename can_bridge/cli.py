@@ -21,19 +21,7 @@ import time
 from typing import Optional
 
 from plants.errors import UserError
-
-
-def _params(items: Optional[list[str]]) -> dict[str, float]:
-    out: dict[str, float] = {}
-    for item in items or []:
-        name, sep, value = item.partition("=")
-        if not sep or not name:
-            raise UserError(f"--param {item!r}: expected NAME=VALUE")
-        try:
-            out[name.strip()] = float(value)
-        except ValueError:
-            raise UserError(f"--param {item!r}: {value!r} is not a number") from None
-    return out
+from plants.params import parse_overrides
 
 
 def _floats(text: Optional[str], n: int, what: str) -> Optional[list[float]]:
@@ -117,7 +105,7 @@ def cmd_plant(args) -> int:
     if args.null_plant:
         from can_bridge.bench import NullPlant
         plant = NullPlant(args.period)
-    node = PlantNode(args.bus, plant, fmu=args.fmu, params=_params(args.param), x0=x0,
+    node = PlantNode(args.bus, plant, fmu=args.fmu, params=parse_overrides(args.param), x0=x0,
                      period=args.period, setpoint_timing=args.setpoint_timing,
                      sync_timeout=args.sync_timeout, rpdo_timeout=args.rpdo_timeout,
                      truth_stream=args.truth, encoder_noise=args.encoder_noise, seed=args.seed)
@@ -176,7 +164,7 @@ def cmd_loop(args) -> int:
     n = int(round(args.duration / args.period))
     if n < 1:
         raise UserError(f"--duration {args.duration!r}: shorter than one period")
-    params = _params(args.param)
+    params = parse_overrides(args.param)
     plant = proc = None
     if spec.is_virtual:
         if args.no_plant:

@@ -12,6 +12,7 @@ import math
 import time
 
 from plants.errors import UserError
+from plants.params import parse_overrides
 
 
 def register(subparsers) -> None:
@@ -92,25 +93,12 @@ def _parse_torque(text: str) -> list[float]:
     return values
 
 
-def _parse_params(items: list[str]) -> dict[str, float]:
-    out: dict[str, float] = {}
-    for item in items:
-        name, sep, value = item.partition("=")
-        if not sep or not name.strip():
-            raise UserError(f"--param: expected NAME=VALUE, got {item!r}")
-        try:
-            out[name.strip()] = float(value)
-        except ValueError:
-            raise UserError(f"--param {name.strip()}: expected a number, got {value!r}") from None
-    return out
-
-
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from fmus.build import INTERNAL_STEP
     from fmus.runtime import ArmFMU, check_step
 
     tau = _parse_torque(args.torque)
-    params = _parse_params(args.param)
+    params = parse_overrides(args.param)
     check_step(args.step, INTERNAL_STEP)  # the FMU checks again; this is the clearer message
     if not (math.isfinite(args.stop) and args.stop > 0):
         raise UserError(f"--stop: expected a positive time, got {args.stop}")

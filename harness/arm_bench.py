@@ -94,8 +94,9 @@ def plot(result: dict, path: str) -> None:
     axes[0].legend()
     for c in cols:
         h = result["columns"][c]["HIL-OC"]["per_trial"]
-        axes[1].semilogy([r[1] for r in h], "o-", mfc="none", label=f"HIL-OC ({c})")
-        axes[1].axhline(result["columns"][c]["FB"]["cost_true"], ls="--", lw=1, label=f"FB ({c})")
+        line, = axes[1].semilogy([r[1] for r in h], "o-", mfc="none", label=f"HIL-OC ({c})")
+        axes[1].axhline(result["columns"][c]["FB"]["cost_true"], ls="--", lw=1, color=line.get_color(),
+                        label=f"FB ({c})")
     axes[1].set_xlabel("trial")
     axes[1].set_ylabel("cost (ground truth)")
     axes[1].set_title("HIL-OC cost per trial")

@@ -37,15 +37,8 @@ def load_config(args):
             quick.setdefault(sec, {})[key] = v
     if getattr(args, "no_plant", False):
         quick.setdefault("wire", {})["start_plant"] = False
-    params = {}
-    for p in getattr(args, "param", None) or []:
-        k, sep, v = p.partition("=")
-        if not sep:
-            raise UserError(f"--param {p!r}: expected NAME=VALUE")
-        try:
-            params[k.strip()] = float(v)
-        except ValueError:
-            raise UserError(f"--param {p!r}: expected a number after '='") from None
+    from plants.params import parse_overrides
+    params = parse_overrides(getattr(args, "param", None))
     if params:
         quick.setdefault("plant", {})["params"] = {**cfg.plant.params, **params}
     for sec, body in quick.items():

@@ -174,6 +174,27 @@ class ArmParams:
         return {"L": L, "mu": mu, "s": s, "Ij": Ij}
 
 
+def parse_overrides(items: list[str] | None) -> dict[str, float]:
+    """`--param NAME=VALUE` options as {name: value}; a clear one-line error otherwise."""
+    from plants.errors import UserError
+
+    out: dict[str, float] = {}
+    for item in items or []:
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise UserError(f"--param {item!r}: expected NAME=VALUE")
+        if name not in PARAMETER_NAMES:
+            raise UserError(f"--param {name}: unknown arm parameter; expected one of " + ", ".join(PARAMETER_NAMES))
+        try:
+            out[name] = float(value)
+        except ValueError:
+            raise UserError(f"--param {name}: expected a number, got {value!r}") from None
+        if not math.isfinite(out[name]):
+            raise UserError(f"--param {name}: expected a finite number, got {value!r}")
+    return out
+
+
 def _rod(m: float, length: float) -> float:
     return m * length**2 / 12.0
 
