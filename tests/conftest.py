@@ -13,6 +13,11 @@ import itertools
 import os
 
 import pytest
+from hypothesis import settings
+
+# The same examples on every run: CI must not turn red on a machine's luck.
+settings.register_profile("hil", derandomize=True, deadline=None)
+settings.load_profile("hil")
 
 _VCAN = os.environ.get("HIL_VCAN", "vcan0")
 _counter = itertools.count()

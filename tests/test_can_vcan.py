@@ -6,6 +6,8 @@ Skipped elsewhere (see conftest.py). Timing figures are printed, never asserted.
 """
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -42,6 +44,15 @@ def ctl(vcan_plant):
     assert proc.poll() is None, "the plant process died"
 
 
+def rpdos_received(c, rx0, expected, timeout=2.0):
+    """The plant's RPDO count since rx0, once it reaches `expected` or the timeout passes:
+    the plant may still be draining the last frames (the shutdown setpoints) when asked."""
+    deadline = time.monotonic() + timeout
+    while bench(c, 0x2008) - rx0 < expected and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return bench(c, 0x2008) - rx0
+
+
 def bench(c, index, fmt="<I"):
     return c._sdo_read(codec.BENCH_NODE, index, fmt=fmt)
 
@@ -61,7 +72,7 @@ def test_lockstep_two_processes_matches_the_virtual_bus(ctl, virtual_bus):
                                           "invalid_readings", "lost_readings")) == 0
     # the plant process saw every SYNC and every setpoint, and nothing it does not consume
     assert bench(ctl, 0x2005) == n          # FMU steps since the reset (SYNCs - 1)
-    assert bench(ctl, 0x2008) - rx0 == 3 * n + 3
+    assert rpdos_received(ctl, rx0, 3 * n + 3) == 3 * n + 3
     assert bench(ctl, 0x2006) == 0
     assert bench(ctl, 0x2009) == 0          # kernel filters: no foreign frame reached it
     assert settled(rec.x[:, :3], policy.q1, period=T) is not None
@@ -87,7 +98,8 @@ def test_realtime_two_processes(ctl):
     assert not rec.aborted, rec.abort_reason
     assert rec.frames_tx["sync"] == n + 1 and bench(ctl, 0x2005) == n
     # every setpoint sent arrived (late ones included); misses are counted, not lost
-    assert bench(ctl, 0x2008) - rx0 == rec.frames_tx["rpdo"] + 3
+    expected = rec.frames_tx["rpdo"] + 3
+    assert rpdos_received(ctl, rx0, expected) == expected
     assert rec.frames_rx["bad_id"] == rec.frames_rx["bad_length"] == 0
     pe = np.abs(rec.period_error) * 1e6
     print(f"\nvcan real time 1 kHz, {n} steps: {int(rec.miss.sum())} deadline misses; SYNC period "
