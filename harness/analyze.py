@@ -98,11 +98,13 @@ def summarize(log: Log) -> dict:
         rows.append({k: s.get(k) for k in ("trial", "cost", "cost_true", "alpha", "accepted", "sweep_ms",
                                            "steps", "misses", "aborted", "wall_s")} | {"trial": t["trial"]})
         for j, m in t["steps"].items():
-            if not m.get("final"):
+            if m.get("final"):
+                continue
+            misses += bool(m.get("miss"))
+            if m.get("compute_us") is not None:
                 compute.append(m["compute_us"])
-                if m.get("slack_us") is not None:
-                    slack.append(m["slack_us"])
-                misses += bool(m.get("miss"))
+            if m.get("slack_us") is not None:
+                slack.append(m["slack_us"])
     frames = {"tx": 0, "rx": 0, "errors": 0}
     ids: dict[str, int] = {}
     for _, f in log.topic("/can/frame"):
@@ -223,7 +225,8 @@ def plot_session(log: Log, out_dir: str | Path) -> list[Path]:
     plt.close(fig)
     paths.append(p)
 
-    comp = [m["compute_us"] for t in trials for m in t["steps"].values() if not m.get("final")]
+    comp = [m["compute_us"] for t in trials for m in t["steps"].values()
+            if not m.get("final") and m.get("compute_us") is not None]
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.hist(comp, bins=100, color="0.3")
     ax.set_yscale("log")

@@ -77,6 +77,7 @@ SCHEMAS: dict[str, dict] = {
                        "sweep_ms": {"type": "number"}, "steps": {"type": "integer"},
                        "wall_s": {"type": "number"}, "aborted": {"type": "boolean"},
                        "abort_reason": {"type": "string"}, "misses": {"type": "integer"},
+                       "filled_steps": {"type": "integer"},
                        "compute_p50_us": {"type": "number"}, "compute_p99_us": {"type": "number"},
                        "compute_max_us": {"type": "number"},
                        "frames_tx": {"type": "object"}, "frames_rx": {"type": "object"},

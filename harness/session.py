@@ -33,6 +33,9 @@ from harness.trial import Wire, run_trial
 from plants.errors import UserError
 
 
+MAX_FILLED = 0.01  # real time: at most 1 % of a trial's steps may have missed their deadline
+
+
 class SessionAborted(RuntimeError):
     """A trial was aborted by the wire (fault, missing readings): the session stops."""
 
@@ -224,7 +227,13 @@ class Session:
         if rec.aborted:
             self._log_trial(log, trial_index, data, policy, x_ref, None, sweep_ms, method, problem)
             raise SessionAborted(f"trial {trial_index}: {rec.abort_reason}")
-        outcome = method.finish_trial(rec.x, rec.u)
+        X, U, filled = data.completed()
+        if filled > MAX_FILLED * problem.N:
+            self._log_trial(log, trial_index, data, policy, x_ref, None, sweep_ms, method, problem)
+            raise SessionAborted(f"trial {trial_index}: {filled} of {problem.N} steps missed their "
+                                 f"deadline (more than {MAX_FILLED:.0%}); the trial cannot be used")
+        data.X, data.U, data.filled = X, U, filled
+        outcome = method.finish_trial(X, U)
         self._log_trial(log, trial_index, data, policy, x_ref, outcome, sweep_ms, method, problem)
         # wait for the writer: encoding alongside the sweep or the next trial would compete
         # for the interpreter (measured: sweep 20 ms -> 800 ms) and distort their timing
@@ -232,10 +241,13 @@ class Session:
 
     def _log_trial(self, log, trial, data, policy, x_ref, outcome, sweep_ms, method, problem):
         rec = data.record
+        X = rec.x if data.X is None else data.X
+        U = rec.u if data.U is None else data.U
         truth = _truth(data.truth, problem)
         n = rec.steps_done
-        comp = rec.compute[:n] * 1e6 if n else np.zeros(1)
-        cost_true = float(problem.cost(truth["x"], rec.u)) if truth is not None and outcome else float("nan")
+        comp = rec.compute[:n][np.isfinite(rec.compute[:n])] * 1e6
+        comp = comp if len(comp) else np.zeros(1)
+        cost_true = float(problem.cost(truth["x"], U)) if truth is not None and outcome else float("nan")
         summary = {"trial": trial, "method": getattr(method, "name", "?"),
                    "cost": outcome.cost if outcome else float("nan"), "cost_true": cost_true,
                    "alpha": outcome.alpha if outcome else float("nan"),
@@ -245,12 +257,13 @@ class Session:
                    "sweep_ms": sweep_ms, "steps": int(n), "wall_s": data.wall_s,
                    "aborted": bool(rec.aborted), "abort_reason": rec.abort_reason or "",
                    "misses": int(np.count_nonzero(rec.miss[:n])),
+                   "filled_steps": data.filled,
                    "compute_p50_us": float(np.median(comp)), "compute_p99_us": float(np.percentile(comp, 99)),
                    "compute_max_us": float(comp.max()),
                    "frames_tx": dict(rec.frames_tx), "frames_rx": dict(rec.frames_rx),
                    "done": bool(method.done), "reason": getattr(method, "reason", "")}
         bundle = {"trial": trial, "t0_ns": data.t0_ns, "t0_perf": data.t0_perf, "frames": data.frames,
-                  "x": rec.x, "x_ref": x_ref, "u": rec.u_policy, "u_sent": rec.u,
+                  "x": X, "x_ref": x_ref, "u": rec.u_policy, "u_sent": U,
                   "du": getattr(policy, "dU", None), "compute": rec.compute, "slack": rec.slack,
                   "miss": rec.miss, "t_meas": rec.t_meas, "enc_raw": rec.enc_raw,
                   "enc_valid": rec.enc_valid, "truth": truth}

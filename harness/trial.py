@@ -47,14 +47,28 @@ class TrialData:
     t0_ns: int
     t0_perf: float
     wall_s: float
+    X: np.ndarray | None = None   # what the controller used (see completed)
+    U: np.ndarray | None = None
+    filled: int = 0
 
-    @property
-    def X(self) -> np.ndarray:
-        return self.record.x
-
-    @property
-    def U(self) -> np.ndarray:
-        return self.record.u
+    def completed(self) -> tuple[np.ndarray, np.ndarray, int]:
+        """(X, U, filled) for the controller. Real time only: a step whose measurement
+        missed its deadline has no estimate (NaN) and no setpoint of its own; the drive held
+        its previous one. X is interpolated between the neighbouring measurements and U
+        carries the held setpoint forward; `filled` counts the steps so completed."""
+        X = np.array(self.record.x, float)
+        U = np.array(self.record.u, float)
+        bad_x = ~np.all(np.isfinite(X), axis=1)
+        bad_u = ~np.all(np.isfinite(U), axis=1)
+        filled = int(max(bad_x.sum(), bad_u.sum()))
+        if bad_x.any() and (~bad_x).sum() >= 2:
+            k = np.arange(len(X))
+            for i in range(X.shape[1]):
+                X[bad_x, i] = np.interp(k[bad_x], k[~bad_x], X[~bad_x, i])
+        last = np.zeros(U.shape[1])
+        for j in np.flatnonzero(bad_u) if bad_u.any() else ():
+            U[j] = U[j - 1] if j > 0 else last
+        return X, U, filled
 
 
 @dataclass
