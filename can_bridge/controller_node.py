@@ -533,6 +533,7 @@ class ControllerNode:
         cnt = {"tx_sync": 0, "tx_rpdo": 0, "rx_encoder": 0, "rx_tpdo": 0, "rx_truth": 0,
                "rx_stale": 0, "rx_bad_id": 0, "rx_bad_length": 0, "rx_error_frames": 0,
                "invalid_readings": 0, "lost_readings": 0}
+
         port = self.port
         port.drain()
         emcy0 = len(self.emcy)
@@ -577,6 +578,11 @@ class ControllerNode:
         rpdo_ids = codec.DRIVE_RPDO_IDS
         decode_encoder, decode_tpdo, decode_truth = (codec.decode_encoder, codec.decode_tpdo,
                                                      codec.decode_truth)
+
+        def bad_length(j, fid, data):   # off the hot path: only for malformed frames
+            cnt["rx_bad_length"] += 1
+            if len(rec.errors) < 50:
+                rec.errors.append(f"SYNC {j}: CAN frame 0x{fid:03X} with {len(data)} data bytes ignored")
         unit, lim = codec.TORQUE_UNIT, TORQUE_LIMIT
         cw_enable = CW_ENABLE_OPERATION
         max_bad = self.max_bad_readings
@@ -645,10 +651,7 @@ class ControllerNode:
                 i = enc_ids.get(fid)
                 if i is not None:
                     if len(data) != 4:
-                        cnt["rx_bad_length"] += 1
-                        if len(rec.errors) < 50:
-                            rec.errors.append(f"SYNC {j}: CAN frame 0x{fid:03X} with {len(data)} "
-                                              "data bytes ignored")
+                        bad_length(j, fid, data)
                         continue
                     e = decode_encoder(data)
                     if e.counter != c:
@@ -666,10 +669,7 @@ class ControllerNode:
                 i = tpdo_ids.get(fid)
                 if i is not None:
                     if len(data) != 4:
-                        cnt["rx_bad_length"] += 1
-                        if len(rec.errors) < 50:
-                            rec.errors.append(f"SYNC {j}: CAN frame 0x{fid:03X} with {len(data)} "
-                                              "data bytes ignored")
+                        bad_length(j, fid, data)
                         continue
                     if not fresh:   # drive frames close a burst: an older SYNC's
                         cnt["rx_stale"] += 1
@@ -686,10 +686,7 @@ class ControllerNode:
                 i = truth_ids.get(fid)
                 if i is not None:
                     if len(data) != 8:
-                        cnt["rx_bad_length"] += 1
-                        if len(rec.errors) < 50:
-                            rec.errors.append(f"SYNC {j}: CAN frame 0x{fid:03X} with {len(data)} "
-                                              "data bytes ignored")
+                        bad_length(j, fid, data)
                         continue
                     if not fresh:
                         cnt["rx_stale"] += 1

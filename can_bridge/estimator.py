@@ -64,18 +64,15 @@ class Unwrapper:
         return self.base[i] + self.turns[i] * COUNT
 
 
-class AlphaBeta:
-    """Critically damped alpha-beta tracker per joint (see module docstring)."""
+class _Tracker:
+    """Per-joint state shared by the estimators: the first valid reading starts a joint
+    at rest; an invalid one (None) predicts with the last velocity."""
 
-    name = "alpha-beta"
+    name = "?"
 
-    def __init__(self, period: float, bandwidth: float = 50.0, n: int = 3,
-                 position: str = "measured") -> None:
+    def __init__(self, period: float, bandwidth: float, n: int, position: str) -> None:
         if not (bandwidth > 0 and period > 0):
-            raise ValueError("alpha-beta: bandwidth and period must be > 0")
-        p = math.exp(-TWO_PI * bandwidth * period)
-        self.alpha = 1.0 - p * p
-        self.beta = (1.0 - p) ** 2
+            raise ValueError(f"{self.name}: bandwidth and period must be > 0")
         self.T = period
         self.n = n
         self.bandwidth = bandwidth
@@ -99,47 +96,45 @@ class AlphaBeta:
         if z is None:
             self.q[i] = qp
             return qp, self.v[i]
+        self._correct(i, z, qp)
+        return (self.q[i] if self.filtered_position else z), self.v[i]
+
+    def _correct(self, i: int, z: float, qp: float) -> None:
+        raise NotImplementedError
+
+
+class AlphaBeta(_Tracker):
+    """Critically damped alpha-beta tracker per joint (see module docstring)."""
+
+    name = "alpha-beta"
+
+    def __init__(self, period: float, bandwidth: float = 50.0, n: int = 3,
+                 position: str = "measured") -> None:
+        super().__init__(period, bandwidth, n, position)
+        p = math.exp(-TWO_PI * bandwidth * period)
+        self.alpha = 1.0 - p * p
+        self.beta = (1.0 - p) ** 2
+
+    def _correct(self, i, z, qp):
         r = z - qp
         self.q[i] = qp + self.alpha * r
         self.v[i] += (self.beta / self.T) * r
-        return (self.q[i] if self.filtered_position else z), self.v[i]
 
 
-class LowPassDiff:
+class LowPassDiff(_Tracker):
     """First-order low-pass of the finite difference per joint."""
 
     name = "lowpass"
 
     def __init__(self, period: float, bandwidth: float = 50.0, n: int = 3,
                  position: str = "measured") -> None:
-        if not (bandwidth > 0 and period > 0):
-            raise ValueError("lowpass: bandwidth and period must be > 0")
+        super().__init__(period, bandwidth, n, position)
         self.a = 1.0 - math.exp(-TWO_PI * bandwidth * period)
-        self.T = period
-        self.n = n
-        self.bandwidth = bandwidth
-        self.filtered_position = _position(position)
-        self.q = [0.0] * n
-        self.v = [0.0] * n
-        self.started = [False] * n
 
-    def reset(self) -> None:
-        self.started = [False] * self.n
-        self.v = [0.0] * self.n
-
-    def update(self, i: int, z: Optional[float]) -> tuple[float, float]:
-        if not self.started[i]:
-            if z is None:
-                return math.nan, math.nan
-            self.q[i], self.v[i], self.started[i] = z, 0.0, True
-            return z, 0.0
-        if z is None:
-            self.q[i] += self.T * self.v[i]
-            return self.q[i], self.v[i]
+    def _correct(self, i, z, qp):
         d = (z - self.q[i]) / self.T
         self.v[i] += self.a * (d - self.v[i])
         self.q[i] = z
-        return z, self.v[i]
 
 
 class FiniteDiff(LowPassDiff):
