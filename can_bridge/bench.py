@@ -27,26 +27,8 @@ from typing import Optional
 
 import numpy as np
 
-
-class NullPlant:
-    """A plant without physics (x stays where it is): isolates the wire's cost."""
-
-    def __init__(self, step: float = 1e-3) -> None:
-        self.step_size = step
-        self.time = 0.0
-        self.x = np.zeros(6)
-
-    def reset(self, x0=None):
-        self.x = np.zeros(6) if x0 is None else np.asarray(x0, dtype=float).copy()
-        self.time = 0.0
-        return self.x.copy()
-
-    def step(self, tau):
-        self.time += self.step_size
-        return self.x.copy()
-
-    def close(self) -> None:
-        pass
+from can_bridge.settings import EstimatorName, Scheduling, Sensing, Timing
+from plants.fields import choices
 
 
 def bench_codec(n: int = 20000) -> dict:
@@ -89,42 +71,21 @@ def bench_codec(n: int = 20000) -> dict:
     return out
 
 
-class _Setup:
-    """A plant (thread on virtual, process otherwise) and a connected controller."""
+def _rig(bus: str, period: float = 1e-3, null: bool = False, **controller):
+    """A plant (thread on virtual, process otherwise) and a connected controller. Timing is
+    measured here, not the watchdogs: a host hiccup of > 10 periods would otherwise fault
+    the drives (RPDO timeout) and end the measurement, hence the huge RPDO timeout."""
+    from can_bridge.rig import open_rig, rig_for
+    from plants.params import X0
 
-    def __init__(self, bus: str, period: float = 1e-3, null: bool = False,
-                 truth: bool = False, **ctl_kw) -> None:
-        from can_bridge.bus import parse_spec
-        from can_bridge.controller_node import ControllerNode
-        from can_bridge.demo import X0
-
-        self.spec = parse_spec(bus)
-        self.plant = self.proc = None
-        if self.spec.is_virtual:
-            from can_bridge.plant_node import PlantNode
-            self.plant = PlantNode(bus, plant=NullPlant(period) if null else None, x0=X0,
-                                   period=period, rpdo_timeout=100000).start()
-        else:
-            from can_bridge.cli import start_plant_process
-            # timing is measured here, not the watchdogs: a host hiccup of > 10 periods
-            # would otherwise fault the drives (RPDO timeout) and end the measurement
-            extra = ["--rpdo-timeout", "100000"] + (["--null-plant"] if null else [])
-            self.proc = start_plant_process(bus, period, extra)
-        self.ctl = ControllerNode(bus, period=period, **ctl_kw)
-        try:
-            self.ctl.connect(timeout=30.0)
-            self.ctl.reset_plant(X0)
-        except BaseException:
-            self.close()
-            raise
-
-    def close(self) -> None:
-        from can_bridge.cli import stop_plant_process
-        self.ctl.close() if hasattr(self, "ctl") else None
-        if self.plant is not None:
-            self.plant.close()
-        if self.proc is not None:
-            stop_plant_process(self.proc)
+    rig = open_rig(rig_for(bus, wire={"bandwidth": 50.0}, period=period, x0=X0,
+                           rpdo_timeout=100000, null_plant=null, controller=controller))
+    try:
+        rig.ctl.reset_plant(X0)
+    except BaseException:
+        rig.close()
+        raise
+    return rig
 
 
 def _pcts(a: np.ndarray, scale: float = 1e6) -> dict:
@@ -136,7 +97,7 @@ def _pcts(a: np.ndarray, scale: float = 1e6) -> dict:
 
 
 def bench_wire(bus: str, n: int = 3000) -> dict:
-    from can_bridge.demo import X0
+    from plants.params import X0
 
     zero = np.zeros(3)
 
@@ -145,7 +106,7 @@ def bench_wire(bus: str, n: int = 3000) -> dict:
 
     out = {"bus": bus}
     for label, null in (("null_plant", True), ("fmu", False)):
-        s = _Setup(bus, null=null)
+        s = _rig(bus, null=null)
         try:
             s.ctl.run(policy, 200, x0_hint=X0)      # warm-up
             s.ctl.reset_plant(X0)
@@ -165,9 +126,10 @@ def bench_wire(bus: str, n: int = 3000) -> dict:
 
 
 def bench_realtime(bus: str, seconds: float = 10.0, period: float = 1e-3) -> dict:
-    from can_bridge.demo import PDStep, X0
+    from controller.pd import PDStep
+    from plants.params import X0
 
-    s = _Setup(bus, period=period, timing="realtime", max_missed=100000)
+    s = _rig(bus, period=period, timing=Timing.REALTIME, max_missed=100000)
     try:
         n = int(round(seconds / period))
         rec = s.ctl.run(PDStep(period), n, x0_hint=X0)
@@ -196,18 +158,21 @@ def bench_estimator(seconds: float = 4.0, period: float = 1e-3) -> dict:
     response (0.5-1.5 s, lag dominates) and while settling (2-4 s, quantisation noise
     dominates); holding x0 at rest the counts are constant and the error is 0."""
     from can_bridge.controller_node import ControllerNode
-    from can_bridge.demo import PDStep, X0
-    from can_bridge.plant_node import PlantNode, TruthRecorder
+    from can_bridge.plant_node import PlantNode
+    from can_bridge.truth import TruthRecorder
+    from controller.pd import PDStep
+    from plants.params import X0
 
     n = int(round(seconds / period))
-    configs = [("alpha-beta", 20.0), ("alpha-beta", 50.0), ("alpha-beta", 80.0),
-               ("lowpass", 20.0), ("lowpass", 40.0), ("diff", 0.0)]
+    E = EstimatorName
+    configs = [(E.ALPHA_BETA, 20.0), (E.ALPHA_BETA, 50.0), (E.ALPHA_BETA, 80.0),
+               (E.LOWPASS, 20.0), (E.LOWPASS, 40.0), (E.DIFF, 0.0)]
     channel = f"virtual:bench-est-{time.monotonic_ns()}"
     plant = PlantNode(channel, x0=X0, period=period).start()
     truth = TruthRecorder(plant)
     rows = []
     try:
-        with ControllerNode(channel, period=period, sensing="ideal") as ctl:
+        with ControllerNode(channel, period=period, sensing=Sensing.IDEAL) as ctl:
             ctl.connect()
             ctl.reset_plant(X0)
             ref = ctl.run(PDStep(period), n, x0_hint=X0)
@@ -252,11 +217,11 @@ def main(argv: Optional[list[str]] = None) -> int:
     p.add_argument("--bus", default="virtual")
     p.add_argument("--steps", type=int, default=3000, help="steps of the lockstep benchmark")
     p.add_argument("--seconds", type=float, default=10.0, help="length of the real-time run")
-    p.add_argument("--sched", choices=("default", "batch"), default="default",
-                   help="scheduling policy of both processes (see can_bridge.bus.set_scheduling)")
+    p.add_argument("--sched", choices=choices(Scheduling), default=Scheduling.DEFAULT.value,
+                   help="scheduling policy of both processes (see can_bridge.ports.set_scheduling)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
-    from can_bridge.bus import set_scheduling
+    from can_bridge.ports import set_scheduling
     set_scheduling(args.sched)
     results = {}
     if args.what in ("codec", "all"):

@@ -69,6 +69,17 @@ CW_FAULT_RESET = 0x0080
 
 MODE_CST = 10  # 0x6060 cyclic synchronous torque
 
+_MASK_6F = 0x6F   # the bits that tell the states of the 0x6F patterns apart
+
+
+def is_operation_enabled(sw: int) -> bool:
+    """Statusword shows Operation enabled (the only state in which torque is applied)."""
+    return sw & _MASK_6F == STATUS_PATTERN[State.OPERATION_ENABLED] & _MASK_6F
+
+
+def is_fault(sw: int) -> bool:
+    return bool(sw & SW_FAULT)
+
 
 def state_from_statusword(sw: int) -> State:
     """Decode a statusword as CiA 402 does (masks 0x4F / 0x6F)."""

@@ -66,24 +66,23 @@ from __future__ import annotations
 
 import logging
 import math
-import random
-import struct
 import threading
-import time
-from dataclasses import dataclass
 from typing import Any, Callable, NamedTuple, Optional, Protocol, Sequence
 
-import can
 import numpy as np
 
 from can_bridge import bus as canbus
 from can_bridge import codec
-from can_bridge.cia402 import Drive402, State, MODE_CST
+from can_bridge import od as objects   # "od" is the name canopen gives its callback argument
+from can_bridge.cia402 import Drive402, State
+from can_bridge.encoders import Encoders
+from can_bridge.node import CanNode
+from can_bridge.plant_services import PlantServices
+from can_bridge.settings import SetpointTiming
 from plants.errors import UserError
 
 log = logging.getLogger(__name__)
 
-SETPOINT_TIMINGS = ("ideal", "delayed")
 _POLL = 0.05   # s: hot-loop receive timeout (watchdog resolution)
 
 
@@ -104,54 +103,6 @@ class PlantStep(NamedTuple):
     time: float         # FMU time after the step [s]
     x: np.ndarray       # true state after the step (6,)
     tau: tuple          # torque applied over the period that ended here [N m] (3,)
-
-
-@dataclass
-class EncoderSample:
-    """One AS5045 reading before it is framed; a hook may change any field."""
-    joint: int          # 0..2
-    angle: int          # counts 0..4095
-    counter: int        # SYNC counter answered
-    ocf: bool = True
-    cof: bool = False
-    lin: bool = False
-    mag_inc: bool = False
-    mag_dec: bool = False
-    corrupt_parity: bool = False
-    send: bool = True   # False: the frame is not sent (a lost reading)
-
-
-EncoderHook = Callable[[int, EncoderSample], Optional[EncoderSample]]
-
-
-class Encoders:
-    """12-bit quantisation of the joint angles, with noise and fault-injection hooks."""
-
-    def __init__(self, offsets: Sequence[float] | None = None, noise_std: float = 0.0,
-                 seed: int | None = None) -> None:
-        self.offsets = list(offsets) if offsets is not None else [0.0, 0.0, 0.0]
-        self.noise_std = float(noise_std)
-        self.rng = random.Random(seed)
-        self.hook: Optional[EncoderHook] = None
-
-    def frames(self, k: int, q: Sequence[float], counter: int) -> list[Optional[bytes]]:
-        out: list[Optional[bytes]] = []
-        noise, hook, offs = self.noise_std, self.hook, self.offsets
-        for i in range(3):
-            qi = q[i] + (self.rng.gauss(0.0, noise) if noise > 0.0 else 0.0)
-            angle = codec.angle_to_counts(qi, offs[i])
-            if hook is None:
-                out.append(codec.encode_encoder(codec.ssi_word(angle), counter))
-                continue
-            s = hook(k, EncoderSample(i, angle, counter))
-            if s is None or not s.send:
-                out.append(None)
-                continue
-            w = codec.ssi_word(s.angle, s.ocf, s.cof, s.lin, s.mag_inc, s.mag_dec)
-            if s.corrupt_parity:
-                w ^= codec.PARITY
-            out.append(codec.encode_encoder(w, s.counter & 0xFF))
-        return out
 
 
 class _DriveIO:
@@ -176,68 +127,28 @@ class _DriveIO:
         self.applied = 0
 
 
-def _od(node_kind: str, heartbeat_ms: int):
-    """Object dictionary of one local node (drive, encoder or bench)."""
-    from canopen import objectdictionary as odm
-    from canopen.objectdictionary import datatypes as dt
-
-    od = odm.ObjectDictionary()
-
-    def var(index, name, data_type, access="rw", default=None, sub=0):
-        v = odm.ODVariable(name, index, sub)
-        v.data_type, v.access_type = data_type, access
-        if default is not None:
-            v.default = default
-        od.add_object(v)
-
-    devtype = {"drive": 0x00020192, "encoder": 0x00010196, "bench": 0}[node_kind]
-    var(0x1000, "Device type", dt.UNSIGNED32, "ro", devtype)
-    var(0x1001, "Error register", dt.UNSIGNED8, "ro", 0)
-    var(0x1017, "Producer heartbeat time", dt.UNSIGNED16, "rw", heartbeat_ms)
-    if node_kind == "drive":
-        var(0x603F, "Error code", dt.UNSIGNED16, "ro", 0)
-        var(0x6040, "Controlword", dt.UNSIGNED16, "rw", 0)
-        var(0x6041, "Statusword", dt.UNSIGNED16, "ro", 0)
-        var(0x6060, "Modes of operation", dt.INTEGER8, "rw", 0)
-        var(0x6061, "Modes of operation display", dt.INTEGER8, "ro", 0)
-        var(0x6071, "Target torque", dt.INTEGER16, "rw", 0)
-        var(0x6072, "Max torque", dt.UNSIGNED16, "rw", codec.TORQUE_LIMIT_PERMILLE)
-        var(0x6076, "Motor rated torque", dt.UNSIGNED32, "ro", codec.RATED_TORQUE_MNM)
-        var(0x6077, "Torque actual value", dt.INTEGER16, "ro", 0)
-    elif node_kind == "bench":
-        var(0x2000, "Bench command", dt.UNSIGNED8, "rw", 0)
-        var(0x2001, "Start state x0", dt.DOMAIN, "rw")
-        var(0x2002, "Truth stream", dt.UNSIGNED8, "rw", 0)
-        var(0x2003, "Setpoint timing", dt.UNSIGNED8, "rw", 0)
-        var(0x2004, "FMU time", dt.REAL64, "ro", 0.0)
-        var(0x2005, "Steps since reset", dt.UNSIGNED32, "ro", 0)
-        var(0x2006, "Missed setpoints", dt.UNSIGNED32, "ro", 0)
-        var(0x2007, "Control period", dt.REAL64, "ro", 0.0)
-        var(0x2008, "Setpoints received", dt.UNSIGNED32, "ro", 0)
-        var(0x2009, "Bad frames", dt.UNSIGNED32, "ro", 0)
-    return od
-
-
-class PlantNode:
+class PlantNode(PlantServices, CanNode):
     """The stand-in arm on a bus (see the module docstring)."""
 
     def __init__(self, bus: str = "virtual", plant: Optional[PlantLike] = None, *,
                  fmu: Optional[str] = None, params: Optional[dict] = None,
                  x0: Optional[Sequence[float]] = None, period: float = 1e-3,
-                 setpoint_timing: str = "ideal", sync_timeout: float = 1.0,
+                 setpoint_timing: str | SetpointTiming = SetpointTiming.IDEAL,
+                 sync_timeout: float = 1.0,
                  rpdo_timeout: int = 10, heartbeat_ms: int = 200, truth_stream: bool = False,
                  encoder_noise: float = 0.0, encoder_offsets: Optional[Sequence[float]] = None,
                  seed: Optional[int] = None, max_torque: int = codec.TORQUE_LIMIT_PERMILLE,
                  on_step: Optional[Callable[[PlantStep], None]] = None,
                  on_frame: Optional[canbus.FrameHook] = None) -> None:
-        if setpoint_timing not in SETPOINT_TIMINGS:
+        try:
+            setpoint_timing = SetpointTiming(setpoint_timing)
+        except ValueError:
             raise UserError(f"setpoint timing {setpoint_timing!r}: expected one of "
-                            + ", ".join(SETPOINT_TIMINGS))
+                            + ", ".join(t.value for t in SetpointTiming)) from None
         if not (period > 0 and math.isfinite(period)):
             raise UserError(f"period {period!r}: expected a positive number of seconds")
         if rpdo_timeout < 1:
             raise UserError(f"rpdo_timeout {rpdo_timeout!r}: expected >= 1 SYNC periods")
-        self.spec = canbus.parse_spec(bus) if isinstance(bus, str) else bus
         self.period = float(period)
         self.setpoint_timing = setpoint_timing
         self.sync_timeout = float(sync_timeout)
@@ -271,34 +182,23 @@ class PlantNode:
         self._emcy_queue: list[tuple[int, int, int, bytes]] = []
         hot_ids = (codec.SYNC_ID,) + codec.DRIVE_RPDO_IDS
         svc_ids = (codec.NMT_ID,) + tuple(codec.SDO_RX_BASE + n for n in codec.SDO_NODES)
-        self._hot_bus = canbus.open_bus(self.spec, hot_ids)
         try:
-            self.port = canbus.make_port(self._hot_bus, on_frame)
-            self._svc_bus = canbus.open_bus(self.spec, svc_ids)
-            if on_frame is not None:
-                _hook_bus(self._svc_bus, on_frame)
-            self._setup_canopen(on_frame)
+            super().__init__(bus, hot_ids, svc_ids, on_frame)
         except BaseException:
-            self._hot_bus.shutdown()
+            if self._owns_plant:
+                self.plant.close()
             raise
-        self._closed = False
 
     # ------------------------------------------------------------------ canopen service side
-    def _setup_canopen(self, on_frame) -> None:
-        import canopen
-
-        net = canopen.Network(self._svc_bus)
-        net.NOTIFIER_CYCLE = 0.1   # service-thread poll: bounds the shutdown time
-        if on_frame is not None:
-            net.listeners.append(_RxHook(on_frame))
-        self.network = net
+    def _setup_canopen(self) -> None:
+        net = self.network
         self.local: dict[int, Any] = {}
         for n in codec.DRIVE_NODES:
-            self.local[n] = net.create_node(n, _od("drive", self.heartbeat_ms))
+            self.local[n] = net.create_node(n, objects.build(objects.DRIVE, self.heartbeat_ms))
         for n in codec.ENCODER_NODES:
-            self.local[n] = net.create_node(n, _od("encoder", self.heartbeat_ms))
+            self.local[n] = net.create_node(n, objects.build(objects.ENCODER, self.heartbeat_ms))
         self.local[codec.BENCH_NODE] = net.create_node(codec.BENCH_NODE,
-                                                       _od("bench", self.heartbeat_ms))
+                                                       objects.build(objects.BENCH, self.heartbeat_ms))
         for n, node in self.local.items():
             node.add_read_callback(self._make_read(n))
             node.add_write_callback(self._make_write(n))
@@ -307,123 +207,6 @@ class PlantNode:
             node.nmt.send_command(codec.NMT_RESET_NODE)        # all before the SDO servers
             node.nmt.send_command(codec.NMT_PRE_OPERATIONAL)   # answer (the controller
         net.connect()                                          # relies on that order)
-
-    def _on_nmt(self, can_id, data, timestamp) -> None:
-        if len(data) != 2:
-            return
-        cmd, target = data[0], data[1]
-        for n, node in self.local.items():
-            if target not in (0, n):
-                continue
-            if cmd in (codec.NMT_RESET_NODE, codec.NMT_RESET_COMMUNICATION):
-                if cmd == codec.NMT_RESET_NODE and n in codec.DRIVE_NODES:
-                    with self._lock:
-                        d = self.drives[codec.DRIVE_NODES.index(n)]
-                        d.sm.boot()
-                        d.clear()
-                node.nmt.send_command(codec.NMT_RESET_NODE)      # boot-up message
-                node.nmt.send_command(codec.NMT_PRE_OPERATIONAL)
-            self.nmt_state[n] = node.nmt._state
-            if n in codec.DRIVE_NODES and self.nmt_state[n] != codec.NMT_OPERATIONAL:
-                # PDOs stop: a drive that can no longer hear RPDOs disables (abort
-                # connection option: disable voltage), never keeps pushing a torque
-                with self._lock:
-                    i = codec.DRIVE_NODES.index(n)
-                    if self.drives[i].sm.state == State.OPERATION_ENABLED:
-                        self._controlword(i, 0x0000)
-                    self.drives[i].latched = self.drives[i].pending = 0
-
-    def _make_read(self, n: int):
-        def read(index, subindex, od, **_):
-            with self._lock:
-                if n in codec.DRIVE_NODES:
-                    d = self.drives[codec.DRIVE_NODES.index(n)]
-                    if index == 0x6041:
-                        return d.sm.statusword()
-                    if index == 0x6061:
-                        return d.sm.mode
-                    if index == 0x6060:
-                        return d.sm.mode
-                    if index == 0x6077:
-                        return d.applied
-                    if index == 0x603F:
-                        return d.sm.fault_code
-                    if index == 0x1001:
-                        return 0x11 if d.sm.state == State.FAULT else 0
-                    if index == 0x6072:
-                        return d.max_torque
-                    if index == 0x6071:
-                        return d.latched
-                elif n == codec.BENCH_NODE:
-                    if index == 0x2001:
-                        x0 = self.x0 if self.x0 is not None else self._x_reset
-                        return struct.pack("<6d", *x0)
-                    if index == 0x2002:
-                        return int(self.truth_stream)
-                    if index == 0x2003:
-                        return SETPOINT_TIMINGS.index(self.setpoint_timing)
-                    if index == 0x2004:
-                        return float(self.plant.time)
-                    if index == 0x2005:
-                        return self._k
-                    if index == 0x2006:
-                        return sum(d.missed for d in self.drives)
-                    if index == 0x2007:
-                        return self.period
-                    if index == 0x2008:
-                        return self.stats["rpdo"]
-                    if index == 0x2009:
-                        return self.stats["bad_frames"]
-            return None
-        return read
-
-    def _make_write(self, n: int):
-        from canopen.sdo import SdoAbortedError
-
-        def write(index, subindex, od, data, **_):
-            if index == 0x1017:
-                return
-            with self._lock:
-                if n in codec.DRIVE_NODES:
-                    i = codec.DRIVE_NODES.index(n)
-                    d = self.drives[i]
-                    if index == 0x6040:
-                        self._controlword(i, struct.unpack("<H", data)[0])
-                    elif index == 0x6060:
-                        mode = struct.unpack("<b", data)[0]
-                        if mode not in (0, MODE_CST):
-                            raise SdoAbortedError(0x06090030)   # value range exceeded
-                        d.sm.mode = mode
-                    elif index == 0x6071:
-                        d.latched = struct.unpack("<h", data)[0]
-                    elif index == 0x6072:
-                        d.max_torque = struct.unpack("<H", data)[0]
-                    else:
-                        raise SdoAbortedError(0x06010002)       # read only
-                elif n == codec.BENCH_NODE:
-                    if index == 0x2000:
-                        if data[0] == 1:
-                            self.reset()
-                        elif data[0] != 0:
-                            raise SdoAbortedError(0x06090030)
-                    elif index == 0x2001:
-                        if len(data) != 48:
-                            raise SdoAbortedError(0x06070010)   # length mismatch
-                        x0 = struct.unpack("<6d", bytes(data))
-                        if not all(math.isfinite(v) for v in x0):
-                            raise SdoAbortedError(0x06090030)
-                        self.x0 = np.array(x0)
-                    elif index == 0x2002:
-                        self.truth_stream = bool(data[0])
-                    elif index == 0x2003:
-                        if data[0] >= len(SETPOINT_TIMINGS):
-                            raise SdoAbortedError(0x06090030)
-                        self.setpoint_timing = SETPOINT_TIMINGS[data[0]]
-                    else:
-                        raise SdoAbortedError(0x06010002)
-                else:
-                    raise SdoAbortedError(0x06010002)
-        return write
 
     # ------------------------------------------------------------------ drive logic
     def _controlword(self, i: int, cw: int) -> None:
@@ -486,6 +269,11 @@ class PlantNode:
             self.stats["resets"] += 1
             return self.x.copy()
 
+    @property
+    def applied_torque(self) -> tuple[float, float, float]:
+        """The torques [N m] applied over the period that ended at the last SYNC."""
+        return self._tau
+
     def add_step_callback(self, fn: Callable[[PlantStep], None]) -> None:
         self.step_callbacks.append(fn)
 
@@ -499,7 +287,7 @@ class PlantNode:
             self._sync_armed = any(d.sm.state == State.OPERATION_ENABLED for d in drives)
             self._idle = 0.0
             self._nonsync = 0
-            ideal = self.setpoint_timing == "ideal"
+            ideal = self.setpoint_timing == SetpointTiming.IDEAL
             tau = [0.0, 0.0, 0.0]
             for i, d in enumerate(drives):
                 d.sm.on_sync()
@@ -662,19 +450,9 @@ class PlantNode:
                 node.nmt.stop_heartbeat()
             except Exception:
                 pass
-        try:
-            self.network.disconnect()
-        except Exception:
-            pass
-        self._hot_bus.shutdown()
+        self._close_buses()
         if self._owns_plant:
             self.plant.close()
-
-    def __enter__(self) -> "PlantNode":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def snapshot_stats(self) -> dict:
         with self._lock:
@@ -684,113 +462,3 @@ class PlantNode:
             out["states"] = [d.sm.state.name for d in self.drives]
             out["k"] = self._k
             return out
-
-
-class TruthRecorder:
-    """In-process ground truth: collects PlantStep records from a PlantNode."""
-
-    def __init__(self, plant: PlantNode) -> None:
-        self.plant = plant
-        self.steps: list[PlantStep] = []
-        plant.add_step_callback(self.steps.append)
-
-    def take(self) -> dict[str, np.ndarray]:
-        steps, self.steps[:] = list(self.steps), []
-        return _truth_arrays([s.counter for s in steps], [s.x for s in steps],
-                             [s.k for s in steps], [s.tau for s in steps])
-
-    def close(self) -> None:
-        try:
-            self.plant.remove_step_callback(self.steps.append)
-        except ValueError:
-            pass
-
-
-class TruthListener:
-    """Ground truth of a plant in another process: listens to SYNC and the bench truth
-    frames (float32) on its own bus endpoint, in a thread that drains promptly. Turn the
-    stream on with `ControllerNode.configure_bench(truth_stream=True)`."""
-
-    def __init__(self, bus: str) -> None:
-        self._bus = canbus.open_bus(bus, (codec.SYNC_ID,) + codec.TRUTH_IDS, rcvbuf=1 << 22)
-        self.port = canbus.make_port(self._bus)
-        self._counters: list[int] = []
-        self._x: list[list[float]] = []
-        self._stop = threading.Event()
-        self._lock = threading.Lock()
-        self._thread = threading.Thread(target=self._loop, name="truth-listener", daemon=True)
-        self._thread.start()
-
-    def _loop(self) -> None:
-        cur: Optional[list[float]] = None
-        counter = 0
-        got = 0
-        while not self._stop.is_set():
-            r = self.port.recv(0.05)
-            if r is None:
-                continue
-            fid, data = r
-            if fid == codec.SYNC_ID and len(data) == 1:
-                counter, cur, got = data[0], [math.nan] * 6, 0
-            elif fid in codec.TRUTH_IDS and len(data) == 8 and cur is not None:
-                i = codec.TRUTH_IDS.index(fid)
-                cur[i], cur[3 + i] = codec.decode_truth(data)
-                got |= 1 << i
-                if got == 7:
-                    with self._lock:
-                        self._counters.append(counter)
-                        self._x.append(cur)
-                    cur = None
-
-    def take(self, settle: float = 0.05) -> dict[str, np.ndarray]:
-        time.sleep(settle)   # the last frames may still be in flight
-        with self._lock:
-            c, x = self._counters, self._x
-            self._counters, self._x = [], []
-        return _truth_arrays(c, x, None, None)
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=1.0)
-        self._bus.shutdown()
-
-
-def _truth_arrays(counters, xs, ks, taus) -> dict[str, np.ndarray]:
-    out = {"counter": np.asarray(counters, dtype=np.int64),
-           "x": np.asarray(xs, dtype=float).reshape(-1, 6)}
-    if ks is not None:
-        out["k"] = np.asarray(ks, dtype=np.int64)
-        out["tau"] = np.asarray(taus, dtype=float).reshape(-1, 3)
-    return out
-
-
-class _RxHook:
-    """A can.Listener that forwards received service frames to a frame hook."""
-
-    def __init__(self, hook) -> None:
-        self.hook = hook
-
-    def on_message_received(self, msg) -> None:
-        self.hook(msg, "rx")
-
-    def on_error(self, exc) -> None:
-        pass
-
-    def stop(self) -> None:
-        pass
-
-    def __call__(self, msg) -> None:
-        self.on_message_received(msg)
-
-
-def _hook_bus(bus, hook) -> None:
-    """Make every send on a (service) bus visible to a frame hook."""
-    send = bus.send
-
-    def hooked(msg, timeout=None):
-        send(msg, timeout)
-        hook(can.Message(timestamp=time.time(), arbitration_id=msg.arbitration_id,
-                         data=bytes(msg.data), is_extended_id=msg.is_extended_id,
-                         is_remote_frame=msg.is_remote_frame, is_rx=False), "tx")
-
-    bus.send = hooked

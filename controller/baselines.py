@@ -12,8 +12,7 @@
 - `LinearMPC`: receding horizon n_t, from the measured state, for LTI models: the
   condensed box QP over the horizon, solved exactly by daqp with a warm start.
 
-Each is a one-trial "method" with the same interface as HIL-OC (`next_policy`,
-`finish_trial`, `done`), so one runner drives them all.
+Each is a one-trial `controller.method.Method`, as HIL-OC is, so one runner drives them all.
 
 Algorithm 1 taken literally can stall: its backward pass evaluates the feedback part of
 (15) on the *previous* iteration's state change dx^{i-1}, so near the optimum, or after a
@@ -27,13 +26,13 @@ model as its own "plant" has Theorem 1's descent guarantee for small alpha.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-import math
 
 import numpy as np
 
 from controller.boxqp import BoxQP, QPError
 from controller.direct import condense
-from controller.hiloc import OnlineStep, OpenLoop, TrialOutcome
+from controller.hiloc import OnlineStep, OpenLoop
+from controller.method import TrialOutcome
 from controller.sweep import Linearization, SweepData
 
 
@@ -127,6 +126,7 @@ class _OneTrial:
     """Shared bookkeeping of the one-trial methods."""
 
     name = "?"
+    reference = None   # the policy is no update around a measured reference
 
     def __init__(self, problem):
         self.problem = problem
@@ -161,6 +161,10 @@ class FB(_OneTrial):
         super().__init__(problem)
         self.solution = solution
 
+    @property
+    def reference(self) -> np.ndarray:
+        return self.solution.X   # the feedback acts on x - x* of the model's prediction
+
     def next_policy(self):
         s = self.solution
         return OnlineStep(self.problem, s.sweep, s.X, s.U, 1.0)
@@ -173,6 +177,8 @@ class RTIPolicy:
     Each re-optimisation starts Algorithm 1 afresh from the measured state, so its
     dx^{i-1} is zero (as Algorithm 1's dx^0); feeding it the difference between the new
     prediction and the previous plan instead was measured 3.6x worse on the arm."""
+
+    updates = None
 
     def __init__(self, problem, model, U_init: np.ndarray, every: int = 1, hessian: str = "ddp"):
         self.problem, self.model = problem, model
@@ -215,6 +221,8 @@ class RTIMPC(_OneTrial):
 
 class LinearMPCPolicy:
     """Receding-horizon cLQR from the measured state (LTI model (Ad, Bd))."""
+
+    updates = None
 
     def __init__(self, problem, Ad: np.ndarray, Bd: np.ndarray, horizon: int):
         if horizon < 1:

@@ -26,13 +26,15 @@ trial budget is spent.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, asdict
+from dataclasses import dataclass
 import math
 
 import numpy as np
 
 from controller.boxqp import BoxQP
+from controller.method import Hessian, TrialOutcome
 from controller.sweep import Linearization, SweepData
+from plants.fields import Settings, SettingError, choice, flag, number
 
 
 def offline_sweep(problem, model, X: np.ndarray, U: np.ndarray, dU: np.ndarray,
@@ -60,6 +62,7 @@ class OnlineStep:
         self.lb = np.ascontiguousarray(problem.lo - U)
         self.ub = np.ascontiguousarray(problem.hi - U)
         self.dU = np.zeros_like(self.uref)   # the updates applied, for the next sweep and the log
+        self.updates = self.dU
         self.qp = BoxQP(U.shape[1])
 
     def __call__(self, j: int, x: np.ndarray) -> np.ndarray:
@@ -77,6 +80,8 @@ class OnlineStep:
 class OpenLoop:
     """u_j = U[j]: the first trial of Algorithm 2 (u^0) and the FF baseline."""
 
+    updates = None
+
     def __init__(self, U: np.ndarray):
         self.U = np.ascontiguousarray(U, dtype=float)
         self.N = len(self.U)
@@ -87,48 +92,37 @@ class OpenLoop:
         return self.U[j]
 
 
-@dataclass
-class TrialOutcome:
-    trial: int            # 0 is the initial trial with u^0
-    cost: float
-    alpha: float          # alpha of the online QP (0 for the initial trial)
-    accepted: bool
-    du_sum: float         # sum_k ||du_k|| applied in this trial
-    cost_change: float    # cost - cost of the reference it was measured against
+@dataclass(frozen=True)
+class HILOCSettings(Settings):
+    """The iteration's settings; the defaults are the paper's Algorithm 2 (the arm's tuned
+    defaults are the harness's [method] section)."""
 
-    def as_dict(self) -> dict:
-        return asdict(self)
+    hessian: Hessian = choice(Hessian.DDP)
+    h_floor: float = number(0.0, lo=0.0, hi=1.0)    # relative eigenvalue floor of the QP Hessian
+    coupling: float = number(1.0, lo=0.0, hi=1.0)   # scale of the du^{i-1} term of (20); 1 = paper
+    alpha0: float = number(1.0, lo=1e-9, hi=1.0)    # alpha of the first trial with the online QP
+    alpha_next: float = number(0.0, lo=0.0, hi=1.0)  # after the first accepted (0: alpha0's chain)
+    alpha_max: float = number(1.0, lo=1e-9, hi=1.0)
+    alpha_grow: float = number(1.0, lo=1.0, hi=16.0)
+    alpha_patience: int = number(1, positive=True, integer=True)  # accepted in a row before growth
+    alpha_min: float = number(1.0 / 1024, positive=True)
+    eps_I: float = number(1e-9, nonneg=True)     # relative to the reference cost
+    eps_u: float = number(1e-6, nonneg=True)     # on sum_k ||du_k||, in control units
+    max_trials: int = number(50, positive=True, integer=True)   # the initial trial included
+    reset_coupling: bool = flag(True)            # on a rejection, drop du^{i-1} from the sweep
 
+    def check(self) -> None:
+        if self.alpha0 > self.alpha_max:
+            raise SettingError("alpha0", f"expected at most alpha_max = {self.alpha_max}, "
+                               f"got {self.alpha0}")
+        if self.alpha_min > self.alpha0:
+            raise SettingError("alpha_min", f"expected at most alpha0 = {self.alpha0}, "
+                               f"got {self.alpha_min}")
 
-@dataclass
-class HILOCSettings:
-    hessian: str = "ddp"
-    h_floor: float = 0.0      # relative eigenvalue floor of the QP Hessian (controller.sweep)
-    coupling: float = 1.0     # scale of the du^{i-1} term of (20); 1 = the paper
-    alpha0: float = 1.0       # alpha of the first trial with the online QP
-    alpha_next: float = 0.0   # alpha after the first accepted one (0: keep alpha0's chain)
-    alpha_max: float = 1.0
-    alpha_grow: float = 1.0
-    alpha_patience: int = 1   # accepted trials in a row before alpha grows
-    alpha_min: float = 1.0 / 1024
-    eps_I: float = 1e-9     # relative to the reference cost
-    eps_u: float = 1e-6     # on sum_k ||du_k||, in control units
-    max_trials: int = 50    # trials in all, the initial one included
-    reset_coupling: bool = True   # on a rejection, drop du^{i-1} from the reused sweep
-
-    def __post_init__(self):
-        if not 0 < self.alpha0 <= 1:
-            raise ValueError(f"alpha0: expected a value in (0, 1], got {self.alpha0}")
-        if not 0 < self.alpha_max <= 1 or self.alpha0 > self.alpha_max:
-            raise ValueError(f"alpha_max: expected a value in [alpha0, 1], got {self.alpha_max}")
-        if not 0 <= self.alpha_next <= 1:
-            raise ValueError(f"alpha_next: expected a value in [0, 1], got {self.alpha_next}")
-        if self.alpha_grow < 1:
-            raise ValueError(f"alpha_grow: expected >= 1, got {self.alpha_grow}")
-        if not 0 < self.alpha_min <= self.alpha0:
-            raise ValueError(f"alpha_min: expected a value in (0, alpha0], got {self.alpha_min}")
-        if self.max_trials < 1:
-            raise ValueError(f"max_trials: expected >= 1, got {self.max_trials}")
+    @classmethod
+    def of(cls, settings: Settings) -> "HILOCSettings":
+        """The HIL-OC fields of a larger settings object (e.g. the [method] section)."""
+        return cls(**{k: getattr(settings, k) for k in cls.field_names()})
 
 
 class HILOC:
@@ -137,6 +131,10 @@ class HILOC:
     """
 
     name = "HIL-OC"
+
+    @property
+    def reference(self) -> np.ndarray | None:
+        return self.X_ref
 
     def __init__(self, problem, model, U0: np.ndarray | None = None,
                  settings: HILOCSettings | None = None):

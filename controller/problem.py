@@ -14,13 +14,15 @@ Two concrete problems:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import StrEnum
 import math
 
 import numpy as np
 
 from plants.arm import ArmModel
+from plants.fields import Settings, SettingError, choice, flag, number, table, vector
 from plants.lti import LTISystem
-from plants.params import NOMINAL, Q0, TORQUE_LIMIT
+from plants.params import NOMINAL, PRESETS, TORQUE_LIMIT, X0, check_arm_overrides
 
 
 def _finite(name: str, a: np.ndarray) -> np.ndarray:
@@ -216,7 +218,7 @@ class ArmReachProblem(OCP):
         N = round(T / dt)
         if abs(N * dt - T) > 1e-9 * T:
             raise ValueError(f"control period: T = {T} s is not a multiple of dt = {dt} s")
-        return cls(N=N, dt=dt, x0=np.array([*Q0, 0.0, 0.0, 0.0]),
+        return cls(N=N, dt=dt, x0=np.array(X0),
                    lo=np.full(3, -TORQUE_LIMIT), hi=np.full(3, TORQUE_LIMIT),
                    Q=np.diag([500.0, 100.0]), R=np.diag([1.0, 1.0, 50.0]))
 
@@ -343,3 +345,48 @@ class ArmDiscreteModel:
     def jacobians(self, X, U):
         _, A, B = self.model.step_jac(X[: len(U)], U, self.dt, self.substeps)
         return A, B
+
+
+# ---- the task and the model as settings (the harness's [task] and [model] sections) ------
+
+Preset = StrEnum("Preset", {name: name for name in PRESETS})
+
+
+@dataclass(frozen=True)
+class ArmTask(Settings):
+    """The reaching task of Section VI (the [task] section); `problem()` builds it."""
+
+    T: float = number(4.0, positive=True)
+    dt: float = number(1e-3, positive=True)
+    Q: tuple = vector((500.0, 100.0), 2, positive=True)
+    R: tuple = vector((1.0, 1.0, 50.0), 3, positive=True)
+    u_max: float = number(TORQUE_LIMIT, positive=True)
+    lift: float = number(0.2)
+    gauss_newton: bool = flag(True)
+
+    def check(self) -> None:
+        steps = self.T / self.dt
+        if abs(steps - round(steps)) > 1e-9 * steps:
+            raise SettingError("T", f"expected a multiple of task.dt = {self.dt} s, got {self.T} s")
+        if self.u_max > TORQUE_LIMIT:
+            raise SettingError("u_max", f"expected at most the drives' limit {TORQUE_LIMIT} N m, "
+                               f"got {self.u_max}")
+
+    def problem(self) -> ArmReachProblem:
+        return ArmReachProblem(N=round(self.T / self.dt), dt=self.dt, x0=np.array(X0),
+                               lo=np.full(3, -self.u_max), hi=np.full(3, self.u_max),
+                               Q=np.diag(self.Q), R=np.diag(self.R), lift=self.lift,
+                               gauss_newton=self.gauss_newton)
+
+
+@dataclass(frozen=True)
+class ModelSettings(Settings):
+    """The controller's model (the [model] section): a preset, overrides, RK4 substeps."""
+
+    preset: Preset = choice(Preset.NOMINAL)
+    params: dict = table(check_arm_overrides)
+    substeps: int = number(1, positive=True, integer=True)
+
+    def model(self, dt: float) -> ArmDiscreteModel:
+        params = PRESETS[self.preset].with_values(**self.params)
+        return ArmDiscreteModel(ArmModel(params), dt, self.substeps)

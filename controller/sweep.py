@@ -56,8 +56,9 @@ import math
 import numpy as np
 
 from controller.boxqp import BoxQP, make_pd
+from controller.method import Hessian
 
-HESSIANS = ("ddp", "literal")
+HESSIANS = tuple(h.value for h in Hessian)
 
 
 class BackwardScan:
@@ -164,7 +165,7 @@ class Linearization:
         self.P = self.scan.matrix(self.d.lxx, phixx)
         self.PB = self.P[1:] @ self.B                                     # P_{k+1} B_k
         PBt = np.swapaxes(self.PB, -1, -2)
-        H = self.d.luu + self.B.swapaxes(-1, -2) @ self.PB if hessian == "ddp" else self.d.luu
+        H = self.d.luu + self.B.swapaxes(-1, -2) @ self.PB if hessian == Hessian.DDP else self.d.luu
         self.H = floor_eigenvalues(make_pd(H), h_floor) if h_floor > 0 else make_pd(H)
         self.K = self.d.lux + PBt @ self.A
 

@@ -6,9 +6,10 @@
 Both take keyword-only `sources`, `output` and `work_dir` to build elsewhere (tests do).
 
 One list: `modelDescription.xml` and the C header `arm_params.h` are generated here at
-build time from `plants.params` (PARAMETERS, TRUE, Q0); neither is committed. The C code
-refers to parameters as `ARM_P_<name>`, so renaming one in params.py without updating
-model.c fails to compile instead of drifting silently.
+build time from `plants.params` (PARAMETERS with their range rules, TRUE, X0); neither is
+committed. The C code refers to parameters as `ARM_P_<name>`, so renaming one in params.py
+without updating model.c fails to compile instead of drifting silently; its range check
+reads `arm_param_bound[]`, so the FMU refuses exactly what ArmParams refuses.
 
 Value references (stable; docs/fmu.md): time 0, inputs tau1..3 = 1..3, outputs 10..18
 (q1..3, qd1..3, x_E, y_E, E_kin), physical parameters 100 + index in PARAMETERS order,
@@ -41,7 +42,7 @@ from pathlib import Path
 
 import plants.params as params_module
 from plants.errors import UserError
-from plants.params import PARAMETERS, Q0, TRUE
+from plants.params import BOUNDS, PARAMETERS, TRUE, X0
 
 FMUS_DIR = Path(__file__).resolve().parent
 SOURCE_DIR = Path(params_module.__file__).resolve().parent / "fmu" / "three_link_arm"
@@ -73,6 +74,8 @@ OUTPUTS = (  # name, unit, description
     ("E_kin", "J", "kinetic energy"),
 )
 START_NAMES = ("q0_1", "q0_2", "q0_3", "qd0_1", "qd0_2", "qd0_3")
+# C codes of plants.params.BOUNDS, as ARM_BOUND_<NAME> in arm_params.h.
+BOUND_CODES = {"any": 0, "positive": 1, "nonneg": 2}
 
 # SI base-unit exponents of every unit that may appear; a new unit in params.py needs a line here.
 BASE_UNITS: dict[str, dict[str, int]] = {
@@ -109,7 +112,7 @@ def variables() -> list[dict]:
             raise RuntimeError(f"parameter name {p.name!r} is not a C identifier")
         out.append(dict(name=p.name, valueReference=VR_PARAM + i, causality="parameter", variability="fixed",
                         initial="exact", unit=p.unit, start=defaults[p.name], description=p.description))
-    starts = [float(v) for v in Q0] + [0.0, 0.0, 0.0]
+    starts = [float(v) for v in X0]
     for j, name in enumerate(START_NAMES):
         joint = j % 3 + 1
         what = f"start angle of joint {joint}" if j < 3 else f"start angular velocity of joint {joint}"
@@ -187,6 +190,8 @@ def build_description_xml(c_files: list[str]) -> str:
 def c_header(token: str) -> str:
     defaults = TRUE.as_dict()
     names = [p.name for p in PARAMETERS]
+    if set(BOUND_CODES) != set(BOUNDS):
+        raise RuntimeError(f"BOUND_CODES in fmus/build.py does not cover plants.params.BOUNDS {BOUNDS}")
 
     def strs(xs):
         return ", ".join(f'"{x}"' for x in xs)
@@ -204,6 +209,7 @@ def c_header(token: str) -> str:
         f"#define ARM_VR_PARAM {VR_PARAM}",
         f"#define ARM_VR_Q0 {VR_Q0} /* q0_1..3, then qd0_1..3 at {VR_QD0}.. */",
         f"#define ARM_N_PARAMS {len(names)}",
+        *[f"#define ARM_BOUND_{b.upper()} {code}" for b, code in BOUND_CODES.items()],
         "",
         "enum {",
         *[f"    ARM_P_{n} = {i}," for i, n in enumerate(names)],
@@ -213,11 +219,14 @@ def c_header(token: str) -> str:
         "static const double arm_param_default[ARM_N_PARAMS] = {",
         *[f"    {_num(defaults[n])}, /* {n} */" for n in names],
         "};",
+        "static const int arm_param_bound[ARM_N_PARAMS] = {",
+        *[f"    ARM_BOUND_{p.bound.upper()}, /* {p.name} */" for p in PARAMETERS],
+        "};",
         f"static const char *const arm_input_name[3] = {{{strs(INPUT_NAMES)}}};",
         f"static const char *const arm_output_name[9] = {{{strs(o[0] for o in OUTPUTS)}}};",
         f"static const char *const arm_start_name[6] = {{{strs(START_NAMES)}}};",
         "static const double arm_start_default[6] = {"
-        + ", ".join(_num(v) for v in [*Q0, 0.0, 0.0, 0.0]) + "};",
+        + ", ".join(_num(v) for v in X0) + "};",
         "",
         "#endif",
         "",

@@ -55,7 +55,7 @@ def _cmd_build(args: argparse.Namespace) -> int:
 
 def _cmd_info(args: argparse.Namespace) -> int:
     from fmus.build import ensure_fmu
-    from fmus.runtime import read_arm_model_description
+    from fmus.fmu_file import read_arm_model_description
     from plants.params import NOMINAL
 
     path = ensure_fmu()

@@ -26,6 +26,8 @@ file, an FMU that is not this project's, an unknown parameter, a step that is no
 multiple of the internal step, a non-finite torque (refused here, before the FMU, which
 refuses it too), and anything the FMU refuses (its log message is quoted).
 
+The file checks are fmus/fmu_file.py.
+
 The hot path (`step`) calls the FMI C functions directly with preallocated ctypes
 arrays; `fmus/bench_fmu.py` compares it with FMPy's convenience wrappers.
 """
@@ -33,6 +35,7 @@ from __future__ import annotations
 
 import collections
 import ctypes
+import io
 import logging
 import math
 import shutil
@@ -43,57 +46,18 @@ from pathlib import Path
 
 import numpy as np
 
+from fmus import build as _build
+from fmus.fmu_file import _FMUFile, _one_line, _verify_library
 from plants.errors import UserError
 
 _log = logging.getLogger(__name__)
 
-INPUTS = ("tau1", "tau2", "tau3")
-STATE = ("q1", "q2", "q3", "qd1", "qd2", "qd3")
-OUTPUTS = STATE + ("x_E", "y_E", "E_kin")
-START = ("q0_1", "q0_2", "q0_3", "qd0_1", "qd0_2", "qd0_3")
+# The harness's view of the value-reference layout; fmus/build.py is the one source.
+INPUTS = tuple(_build.INPUT_NAMES)
+OUTPUTS = tuple(o[0] for o in _build.OUTPUTS)
+STATE = OUTPUTS[:6]
+START = tuple(_build.START_NAMES)
 _STATUS = ("OK", "WARNING", "DISCARD", "ERROR", "FATAL")
-
-
-def _one_line(text: object) -> str:
-    return " ".join(str(text).split())
-
-
-def read_arm_model_description(path: Path):
-    """The model description of an arm FMU at `path`, checked to be one of ours."""
-    import fmpy
-    from fmpy import read_model_description
-    from plants.params import PARAMETER_NAMES
-
-    if not path.exists():
-        raise UserError(f"FMU not found: {path}")
-    if not path.is_file():
-        raise UserError(f"not an FMU file: {path}")
-    if not zipfile.is_zipfile(path):
-        raise UserError(f"not an FMU: {path} is not a zip archive (truncated or corrupt?)")
-    try:
-        with zipfile.ZipFile(path) as zf:
-            names = set(zf.namelist())
-            bad = zf.testzip()
-        if bad is not None:
-            raise UserError(f"corrupt FMU {path}: member {bad} fails its CRC check")
-        md = read_model_description(str(path), validate=False)
-    except UserError:
-        raise
-    except Exception as exc:  # zipfile, lxml and FMPy raise many kinds
-        raise UserError(f"cannot read FMU {path}: {_one_line(exc)}") from None
-    if not md.fmiVersion.startswith("3.") or md.coSimulation is None:
-        raise UserError(f"{path} is not an FMI 3.0 Co-Simulation FMU (fmiVersion {md.fmiVersion})")
-    have = {v.name for v in md.modelVariables}
-    missing = [n for n in (*INPUTS, *OUTPUTS, *PARAMETER_NAMES, *START) if n not in have]
-    if missing:
-        raise UserError(f"{path} is not a three-link-arm FMU of this project: missing variables "
-                        + ", ".join(missing[:8]) + (" ..." if len(missing) > 8 else ""))
-    binary = f"binaries/{fmpy.platform_tuple}/{md.coSimulation.modelIdentifier}{fmpy.sharedLibraryExtension}"
-    if binary not in names:
-        raise UserError(f"{path} has no binary for this platform ({binary})")
-    if not md.coSimulation.fixedInternalStepSize:
-        raise UserError(f"{path} declares no fixedInternalStepSize")
-    return md
 
 
 def check_step(step: float, internal: float) -> float:
@@ -122,14 +86,15 @@ class ArmFMU:
             from fmus.build import ensure_fmu
             path = ensure_fmu()
         self.path = Path(path)
-        md = read_arm_model_description(self.path)
+        fmu = _FMUFile(self.path)
+        md = fmu.md
         self.model_description = md
         self._vr = {v.name: v.valueReference for v in md.modelVariables}
         self.internal_step = float(md.coSimulation.fixedInternalStepSize)
         self.params = self._check_params(params)
         self.step_size = check_step(step, self.internal_step)
         self.x0 = None if x0 is None else self._check_x0(x0)
-        self._open(md)
+        self._open(fmu)
         try:
             self.reset()
         except BaseException:
@@ -172,14 +137,26 @@ class ArmFMU:
             raise UserError(f"start state x0 must be finite, got {x.tolist()}")
         return x
 
-    def _open(self, md) -> None:
-        from fmpy import extract
+    def _open(self, fmu: _FMUFile) -> None:
         from fmpy.fmi3 import FMU3Slave, fmi3Boolean, fmi3Float64, fmi3ValueReference
 
+        md = fmu.md
         self._tmpdir = tempfile.mkdtemp(prefix="hil-arm-fmu-")
         try:
-            extract(str(self.path), unzipdir=self._tmpdir)
-            self.slave = FMU3Slave(guid=md.guid, unzipDirectory=self._tmpdir,
+            with zipfile.ZipFile(io.BytesIO(fmu.data)) as zf:  # the bytes that were checked
+                zf.extractall(self._tmpdir)  # (zipfile drops absolute paths and "..")
+        except Exception as exc:
+            self.close()
+            raise UserError(f"cannot extract FMU {self.path}: {_one_line(exc)}") from None
+        library = Path(self._tmpdir, *fmu.binary.split("/"))
+        # The ELF check in _FMUFile catches truncation; this catches the rest of what would kill
+        # the process in dlopen: a child process loads it first (once per file version).
+        problem = _verify_library(fmu.key, library)
+        if problem:
+            self.close()
+            raise UserError(f"{self.path}: refusing to load {fmu.binary}: {problem}")
+        try:
+            self.slave = FMU3Slave(guid=md.guid, unzipDirectory=self._tmpdir, libraryPath=str(library),
                                    modelIdentifier=md.coSimulation.modelIdentifier, instanceName="arm")
         except Exception as exc:
             self.close()

@@ -107,7 +107,7 @@ def plot(result: dict, path: str) -> None:
 
 
 def cmd(args) -> int:
-    from harness.commands import load_config
+    from harness.config import load_config
     from plants.errors import UserError
 
     sensings = [s.strip() for s in args.columns.split(",") if s.strip()]

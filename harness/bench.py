@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 
+from controller.method import Hessian
 from plants.errors import UserError
 
 
@@ -56,7 +57,7 @@ class LQRSetup:
     N: int = 50
     max_trials: int = 50
     alpha0: float = 1.0
-    hessians: tuple[str, ...] = ("ddp", "literal")
+    hessians: tuple[str, ...] = tuple(h.value for h in Hessian)
     mpc_horizons: tuple[int, ...] = (20, 1)
 
     def build(self):
@@ -244,7 +245,7 @@ def cmd_bench_lqr(args) -> int:
         raise UserError("--s-values: expected model errors s in [0, 1)")
     if args.n < 1:
         raise UserError(f"--n: expected a positive state dimension, got {args.n}")
-    hessians = ("ddp", "literal") if args.hessian == "both" else (args.hessian,)
+    hessians = LQRSetup.hessians if args.hessian == "both" else (args.hessian,)
     setup = LQRSetup(n=args.n, eig_range=tuple(lo_hi), seed=args.seed, max_trials=args.max_trials,
                      alpha0=args.alpha0, hessians=hessians)
     jobs = args.jobs or os.cpu_count() or 1

@@ -2,7 +2,7 @@
 
 A module that owns commands exposes `register(subparsers)`; each command's handler
 is set with `parser.set_defaults(func=...)` and returns an exit status. User errors
-(`UserError`) print one line and exit 2, without a traceback.
+(`UserError`) print one line and exit 2, without a traceback (plants.errors.run_command).
 """
 from __future__ import annotations
 
@@ -10,13 +10,14 @@ import argparse
 import importlib
 import sys
 
-from plants.errors import UserError
+from plants.errors import run_command
 
 # Modules that add subcommands, in help order. Kept as names so that a broken room
 # does not break `hil --help` for the others.
 COMMAND_MODULES = (
     "fmus.cli",
     "can_bridge.cli",
+    "harness.loop",
     "harness.commands",
 )
 
@@ -44,17 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    try:
-        return int(args.func(args) or 0)
-    except UserError as exc:
-        print(f"hil: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("hil: interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:  # output piped into head & co.
-        sys.stderr.close()
-        return 0
+    return run_command(args.func, args)
 
 
 if __name__ == "__main__":

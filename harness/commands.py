@@ -3,57 +3,21 @@ from __future__ import annotations
 
 import sys
 
+from can_bridge.settings import Sensing, Timing
+from controller.method import Hessian, MethodName
+from harness.config import load_config, parse_sets
 from plants.errors import UserError
-
-
-def _overrides(items: list[str]) -> dict:
-    """--set SECTION.KEY=VALUE (VALUE in TOML syntax; bare words are strings)."""
-    import tomllib
-    out: dict = {}
-    for item in items or []:
-        key, sep, value = item.partition("=")
-        section, dot, name = key.strip().partition(".")
-        if not sep or not dot or not section or not name:
-            raise UserError(f"--set {item!r}: expected SECTION.KEY=VALUE, e.g. task.T=1.0")
-        try:
-            parsed = tomllib.loads(f"v = {value}")["v"]
-        except tomllib.TOMLDecodeError:
-            parsed = value
-        out.setdefault(section, {})[name] = parsed
-    return out
-
-
-def load_config(args):
-    from harness.config import load
-    cfg = load(getattr(args, "config", None))
-    sets = _overrides(getattr(args, "set", None))
-    quick = {}
-    for flag, (sec, key) in {"method": ("method", "name"), "bus": ("wire", "bus"),
-                             "timing": ("wire", "timing"), "sensing": ("wire", "sensing"),
-                             "trials": ("method", "max_trials"), "out": ("output", "dir"),
-                             "name": ("output", "name")}.items():
-        v = getattr(args, flag, None)
-        if v is not None:
-            quick.setdefault(sec, {})[key] = v
-    if getattr(args, "no_plant", False):
-        quick.setdefault("wire", {})["start_plant"] = False
-    from plants.params import parse_overrides
-    params = parse_overrides(getattr(args, "param", None))
-    if params:
-        quick.setdefault("plant", {})["params"] = {**cfg.plant.params, **params}
-    for sec, body in quick.items():
-        sets.setdefault(sec, {}).update(body)
-    return cfg.with_overrides(**sets) if sets else cfg
+from plants.fields import choices
 
 
 def _add_run_options(p) -> None:
     p.add_argument("--config", metavar="FILE", help="TOML configuration (default: the built-in Section VI task)")
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="override one field, e.g. --set task.T=1.0 (repeatable)")
-    p.add_argument("--method", choices=("hiloc", "ff", "fb", "rti"), help="controller (default hiloc)")
+    p.add_argument("--method", choices=choices(MethodName), help="controller (default hiloc)")
     p.add_argument("--bus", help="virtual (default), socketcan:vcan0, or any python-can INTERFACE:CHANNEL")
-    p.add_argument("--timing", choices=("lockstep", "realtime"), help="SYNC timing (default lockstep)")
-    p.add_argument("--sensing", choices=("encoders", "ideal"), help="state from 12-bit encoders or bench truth")
+    p.add_argument("--timing", choices=choices(Timing), help="SYNC timing (default lockstep)")
+    p.add_argument("--sensing", choices=choices(Sensing), help="state from 12-bit encoders or bench truth")
     p.add_argument("--trials", type=int, help="trial budget")
     p.add_argument("--param", action="append", metavar="NAME=VALUE", help="plant (FMU) parameter override")
     p.add_argument("--no-plant", action="store_true", help="do not start a stand-in plant: real hardware answers")
@@ -108,7 +72,7 @@ def register(sub) -> None:
     lqr.add_argument("--seed", type=int, default=0, help="seed of the random orthogonal V (default 0)")
     lqr.add_argument("--n", type=int, default=20, help="states = controls (default 20)")
     lqr.add_argument("--eig-range", default="-0.25,0.25", metavar="LO,HI", help="eigenvalue range of A")
-    lqr.add_argument("--hessian", choices=("ddp", "literal", "both"), default="both",
+    lqr.add_argument("--hessian", choices=choices(Hessian) + ("both",), default="both",
                      help="per-step QP Hessian of HIL-OC (default both: ddp is primary)")
     lqr.add_argument("--max-trials", type=int, default=50, help="HIL-OC trial budget (default 50)")
     lqr.add_argument("--alpha0", type=float, default=1.0, help="HIL-OC's first alpha (default 1)")
@@ -167,7 +131,7 @@ def _run(args):
 def _config_show(args):
     from harness.config import load
     cfg = load(args.file)
-    sets = _overrides(args.set)
+    sets = parse_sets(args.set)
     if sets:
         cfg = cfg.with_overrides(**sets)
     sys.stdout.write(cfg.to_toml())

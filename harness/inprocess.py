@@ -1,8 +1,7 @@
 """Run any controller on a plant in-process, without the CAN wire.
 
 Plants: the exact LTI system (zero-order hold, exact) or the arm FMU through FMPy.
-A method is anything with `next_policy()`, `finish_trial(X, U)` and `done`; a policy
-is `u_j = policy(j, x_j)`. The runner clamps every control to the box once more, as the
+A method is a `controller.method.Method`; a policy is `u_j = policy(j, x_j)`. The runner clamps every control to the box once more, as the
 wire does.
 """
 from __future__ import annotations
@@ -27,7 +26,7 @@ class LTIPlant:
         return self.x.copy()
 
 
-def run_trial(plant, policy, problem) -> tuple[np.ndarray, np.ndarray]:
+def simulate_trial(plant, policy, problem) -> tuple[np.ndarray, np.ndarray]:
     """One trial: reset, then N steps of measure -> policy -> clamp -> apply."""
     N = problem.N
     X = np.empty((N + 1, problem.n))
@@ -47,7 +46,7 @@ def run_method(method, plant, problem, on_trial=None):
     trials = []
     while not method.done:
         policy = method.next_policy()
-        X, U = run_trial(plant, policy, problem)
+        X, U = simulate_trial(plant, policy, problem)
         outcome = method.finish_trial(X, U)
         trials.append((X, U, outcome))
         if on_trial:

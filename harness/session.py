@@ -21,15 +21,15 @@ from dataclasses import dataclass, field
 import hashlib
 import json
 import signal
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from controller.method import Method, MethodName
 from harness.config import Config, from_dict
 from harness.mcap_log import McapLog, stamp
-from harness.trial import Wire, run_trial
+from harness.trial import FrameBuffer, run_trial
 from plants.errors import UserError
 
 
@@ -62,17 +62,17 @@ def _alg1_cached(config: Config, problem, model, cache_dir: Path):
     return sol
 
 
-def build_method(config: Config, problem, model, cache_dir: Path):
+def build_method(config: Config, problem, model, cache_dir: Path) -> Method:
     from controller.baselines import FB, FF, RTIMPC
     from controller.hiloc import HILOC
 
     name = config.method.name
-    if name == "hiloc":
+    if name == MethodName.HILOC:
         return HILOC(problem, model, settings=config.hiloc_settings())
     sol = _alg1_cached(config, problem, model, cache_dir)
-    if name == "ff":
+    if name == MethodName.FF:
         return FF(problem, sol)
-    if name == "fb":
+    if name == MethodName.FB:
         return FB(problem, sol)
     return RTIMPC(problem, model, sol.U, every=config.method.rti_every, hessian=config.method.hessian)
 
@@ -139,7 +139,7 @@ class Session:
         model = cfg.make_model()
         path = self.path or self._default_path()
         cache = Path(cfg.output.dir) / ".cache"
-        if cfg.method.name != "hiloc":
+        if cfg.method.name != MethodName.HILOC:
             self.out(f"{cfg.method.name.upper()}: Algorithm 1 on the model (cached in {cache}) ...")
         t = time.perf_counter()
         method = build_method(cfg, problem, model, cache)
@@ -174,18 +174,20 @@ class Session:
 
         if threading_main():
             signal.signal(signal.SIGTERM, on_term)
-        wire = None
+        rig = None
+        frames = FrameBuffer()
         try:
-            wire = Wire.open(cfg)
+            from can_bridge.rig import open_rig
+            rig = open_rig(cfg.rig_spec(), on_frame=frames)
             self.out(f"session {path} ({cfg.method.name}, {cfg.wire.bus}, {cfg.wire.timing}, "
                      f"{problem.N} steps of {problem.dt * 1e3:g} ms)")
             while not method.done:
-                self._one_trial(method, wire, problem, log)
+                self._one_trial(method, rig, frames, problem, log)
         except KeyboardInterrupt:
             interrupted = True
-            if wire is not None:  # the partial trial's frames, the safe-state commands among them
+            if rig is not None:  # the partial trial's frames, the safe-state commands among them
                 k = len(method.outcomes)
-                for (ts, d, cid, ext, dlc, data, err) in wire.frames.take():
+                for (ts, d, cid, ext, dlc, data, err) in frames.take():
                     t = int(ts * 1e9)
                     log.put("/can/frame", t, {"timestamp": stamp(t), "trial": k, "dir": d, "id": cid,
                                               "extended": ext, "dlc": dlc, "data": list(data),
@@ -202,27 +204,25 @@ class Session:
             raise UserError(f"session aborted: {exc} (log: {path})") from None
         finally:
             try:
-                if wire is not None:
-                    wire.close()
+                if rig is not None:
+                    rig.close()
             finally:
                 now = time.time_ns()
                 log.put("/session/event", now, {"timestamp": stamp(now), "kind": "finish",
-                                                "text": getattr(method, "reason", "")})
+                                                "text": method.reason})
                 log.close()
                 if threading_main():
                     signal.signal(signal.SIGTERM, old_term)
         best = min((o.cost for o in method.outcomes if o.accepted), default=float("nan"))
-        return SessionResult(path, method.outcomes, method.done, getattr(method, "reason", ""), best,
-                             interrupted)
+        return SessionResult(path, method.outcomes, method.done, method.reason, best, interrupted)
 
-    def _one_trial(self, method, wire, problem, log) -> None:
+    def _one_trial(self, method: Method, rig, frames, problem, log) -> None:
         t = time.perf_counter()
         policy = method.next_policy()
         sweep_ms = (time.perf_counter() - t) * 1e3
-        x_ref = getattr(method, "X_ref", None)
-        x_ref = None if x_ref is None or not hasattr(policy, "dU") else x_ref
+        x_ref = method.reference if policy.updates is not None else None
         trial_index = len(method.outcomes)
-        data = run_trial(wire, policy, problem)
+        data = run_trial(rig, frames, policy, problem)
         rec = data.record
         if rec.aborted:
             self._log_trial(log, trial_index, data, policy, x_ref, None, sweep_ms, method, problem)
@@ -248,7 +248,7 @@ class Session:
         comp = rec.compute[:n][np.isfinite(rec.compute[:n])] * 1e6
         comp = comp if len(comp) else np.zeros(1)
         cost_true = float(problem.cost(truth["x"], U)) if truth is not None and outcome else float("nan")
-        summary = {"trial": trial, "method": getattr(method, "name", "?"),
+        summary = {"trial": trial, "method": method.name,
                    "cost": outcome.cost if outcome else float("nan"), "cost_true": cost_true,
                    "alpha": outcome.alpha if outcome else float("nan"),
                    "accepted": bool(outcome.accepted) if outcome else False,
@@ -261,10 +261,10 @@ class Session:
                    "compute_p50_us": float(np.median(comp)), "compute_p99_us": float(np.percentile(comp, 99)),
                    "compute_max_us": float(comp.max()),
                    "frames_tx": dict(rec.frames_tx), "frames_rx": dict(rec.frames_rx),
-                   "done": bool(method.done), "reason": getattr(method, "reason", "")}
+                   "done": bool(method.done), "reason": method.reason}
         bundle = {"trial": trial, "t0_ns": data.t0_ns, "t0_perf": data.t0_perf, "frames": data.frames,
                   "x": X, "x_ref": x_ref, "u": rec.u_policy, "u_sent": U,
-                  "du": getattr(policy, "dU", None), "compute": rec.compute, "slack": rec.slack,
+                  "du": policy.updates, "compute": rec.compute, "slack": rec.slack,
                   "miss": rec.miss, "t_meas": rec.t_meas, "enc_raw": rec.enc_raw,
                   "enc_valid": rec.enc_valid, "truth": truth}
         log.put_trial(bundle)

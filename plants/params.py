@@ -1,8 +1,9 @@
 """Physical parameters of the three-link arm: one list, two presets.
 
 `PARAMETERS` is the single source of truth for the FMU's parameters (the FMU build
-generates its modelDescription.xml and C parameter table from it) and for the
-controller's model `plants.arm`. `TRUE` holds the FMU defaults ("the hardware");
+generates its modelDescription.xml and C parameter table from it, range rules included),
+for the `ArmParams` dataclass (generated from it) and for the controller's model
+`plants.arm`. `TRUE` holds the FMU defaults ("the hardware");
 `NOMINAL` is what the controller believes: uniform rods, point masses, no rotor
 inertia, no friction, no cables.
 
@@ -17,10 +18,13 @@ the tip of link 3. Joint torque:
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, make_dataclass, replace
 import math
 
 import numpy as np
+
+
+BOUNDS = ("any", "positive", "nonneg")  # every value must also be finite
 
 
 @dataclass(frozen=True)
@@ -28,112 +32,78 @@ class Param:
     name: str
     unit: str
     description: str
+    bound: str  # one of BOUNDS: checked by ArmParams and, via arm_params.h, by the FMU
+
+    def __post_init__(self) -> None:
+        if self.bound not in BOUNDS:
+            raise ValueError(f"parameter {self.name}: bound {self.bound!r} is not one of {BOUNDS}")
 
 
-def _p(name: str, unit: str, description: str) -> Param:
-    return Param(name, unit, description)
+def _p(name: str, unit: str, bound: str, description: str) -> Param:
+    return Param(name, unit, description, bound)
 
 
 # Order matters: it is the FMU's value-reference order for parameters.
 PARAMETERS: tuple[Param, ...] = (
-    _p("l1", "m", "length of link 1 (joint 1 to joint 2)"),
-    _p("l2", "m", "length of link 2 (joint 2 to joint 3)"),
-    _p("l3", "m", "length of link 3 (joint 3 to the tip)"),
-    _p("m1", "kg", "mass of link 1 (structure only)"),
-    _p("m2", "kg", "mass of link 2 (structure only)"),
-    _p("m3", "kg", "mass of link 3 (structure only)"),
-    _p("c1x", "m", "COM of link 1 along the link, from joint 1"),
-    _p("c2x", "m", "COM of link 2 along the link, from joint 2"),
-    _p("c3x", "m", "COM of link 3 along the link, from joint 3"),
-    _p("c1y", "m", "COM of link 1 across the link"),
-    _p("c2y", "m", "COM of link 2 across the link"),
-    _p("c3y", "m", "COM of link 3 across the link"),
-    _p("I1", "kg.m2", "inertia of link 1 about its COM"),
-    _p("I2", "kg.m2", "inertia of link 2 about its COM"),
-    _p("I3", "kg.m2", "inertia of link 3 about its COM"),
-    _p("m_motor2", "kg", "mass of motor 2, carried at the distal end of link 1"),
-    _p("m_motor3", "kg", "mass of motor 3, carried at the distal end of link 2"),
-    _p("m_ee", "kg", "end-effector mass at the tip of link 3"),
-    _p("J_rotor1", "kg.m2", "rotor inertia of motor 1 (turns with link 1)"),
-    _p("J_rotor2", "kg.m2", "rotor inertia of motor 2 (turns with link 2)"),
-    _p("J_rotor3", "kg.m2", "rotor inertia of motor 3 (turns with link 3)"),
-    _p("b1", "N.m.s/rad", "viscous friction of joint 1"),
-    _p("b2", "N.m.s/rad", "viscous friction of joint 2"),
-    _p("b3", "N.m.s/rad", "viscous friction of joint 3"),
-    _p("tau_c1", "N.m", "Coulomb friction of joint 1"),
-    _p("tau_c2", "N.m", "Coulomb friction of joint 2"),
-    _p("tau_c3", "N.m", "Coulomb friction of joint 3"),
-    _p("v_c", "rad/s", "velocity scale of the tanh-smoothed Coulomb friction"),
-    _p("k1", "N.m/rad", "cable stiffness across joint 1"),
-    _p("k2", "N.m/rad", "cable stiffness across joint 2"),
-    _p("k3", "N.m/rad", "cable stiffness across joint 3"),
-    _p("d1", "N.m.s/rad", "cable damping across joint 1"),
-    _p("d2", "N.m.s/rad", "cable damping across joint 2"),
-    _p("d3", "N.m.s/rad", "cable damping across joint 3"),
-    _p("q_rest1", "rad", "joint 1 angle at which the cable is relaxed"),
-    _p("q_rest2", "rad", "joint 2 angle at which the cable is relaxed"),
-    _p("q_rest3", "rad", "joint 3 angle at which the cable is relaxed"),
+    _p("l1", "m", "positive", "length of link 1 (joint 1 to joint 2)"),
+    _p("l2", "m", "positive", "length of link 2 (joint 2 to joint 3)"),
+    _p("l3", "m", "positive", "length of link 3 (joint 3 to the tip)"),
+    _p("m1", "kg", "nonneg", "mass of link 1 (structure only)"),
+    _p("m2", "kg", "nonneg", "mass of link 2 (structure only)"),
+    _p("m3", "kg", "nonneg", "mass of link 3 (structure only)"),
+    _p("c1x", "m", "any", "COM of link 1 along the link, from joint 1"),
+    _p("c2x", "m", "any", "COM of link 2 along the link, from joint 2"),
+    _p("c3x", "m", "any", "COM of link 3 along the link, from joint 3"),
+    _p("c1y", "m", "any", "COM of link 1 across the link"),
+    _p("c2y", "m", "any", "COM of link 2 across the link"),
+    _p("c3y", "m", "any", "COM of link 3 across the link"),
+    _p("I1", "kg.m2", "nonneg", "inertia of link 1 about its COM"),
+    _p("I2", "kg.m2", "nonneg", "inertia of link 2 about its COM"),
+    _p("I3", "kg.m2", "nonneg", "inertia of link 3 about its COM"),
+    _p("m_motor2", "kg", "nonneg", "mass of motor 2, carried at the distal end of link 1"),
+    _p("m_motor3", "kg", "nonneg", "mass of motor 3, carried at the distal end of link 2"),
+    _p("m_ee", "kg", "nonneg", "end-effector mass at the tip of link 3"),
+    _p("J_rotor1", "kg.m2", "nonneg", "rotor inertia of motor 1 (turns with link 1)"),
+    _p("J_rotor2", "kg.m2", "nonneg", "rotor inertia of motor 2 (turns with link 2)"),
+    _p("J_rotor3", "kg.m2", "nonneg", "rotor inertia of motor 3 (turns with link 3)"),
+    _p("b1", "N.m.s/rad", "nonneg", "viscous friction of joint 1"),
+    _p("b2", "N.m.s/rad", "nonneg", "viscous friction of joint 2"),
+    _p("b3", "N.m.s/rad", "nonneg", "viscous friction of joint 3"),
+    _p("tau_c1", "N.m", "nonneg", "Coulomb friction of joint 1"),
+    _p("tau_c2", "N.m", "nonneg", "Coulomb friction of joint 2"),
+    _p("tau_c3", "N.m", "nonneg", "Coulomb friction of joint 3"),
+    _p("v_c", "rad/s", "positive", "velocity scale of the tanh-smoothed Coulomb friction"),
+    _p("k1", "N.m/rad", "nonneg", "cable stiffness across joint 1"),
+    _p("k2", "N.m/rad", "nonneg", "cable stiffness across joint 2"),
+    _p("k3", "N.m/rad", "nonneg", "cable stiffness across joint 3"),
+    _p("d1", "N.m.s/rad", "nonneg", "cable damping across joint 1"),
+    _p("d2", "N.m.s/rad", "nonneg", "cable damping across joint 2"),
+    _p("d3", "N.m.s/rad", "nonneg", "cable damping across joint 3"),
+    _p("q_rest1", "rad", "any", "joint 1 angle at which the cable is relaxed"),
+    _p("q_rest2", "rad", "any", "joint 2 angle at which the cable is relaxed"),
+    _p("q_rest3", "rad", "any", "joint 3 angle at which the cable is relaxed"),
 )
 
 PARAMETER_NAMES: tuple[str, ...] = tuple(p.name for p in PARAMETERS)
 
 Q0 = (-math.pi / 4, 0.0, 0.0)
+X0 = (*Q0, 0.0, 0.0, 0.0)  # the start state: at Q0, at rest
 TORQUE_LIMIT = 0.2  # N m, per joint (Maxon EC 45 flat on the arm)
 
 
-@dataclass(frozen=True)
-class ArmParams:
-    """Values for every entry of PARAMETERS (SI units)."""
-
-    l1: float
-    l2: float
-    l3: float
-    m1: float
-    m2: float
-    m3: float
-    c1x: float
-    c2x: float
-    c3x: float
-    c1y: float
-    c2y: float
-    c3y: float
-    I1: float
-    I2: float
-    I3: float
-    m_motor2: float
-    m_motor3: float
-    m_ee: float
-    J_rotor1: float
-    J_rotor2: float
-    J_rotor3: float
-    b1: float
-    b2: float
-    b3: float
-    tau_c1: float
-    tau_c2: float
-    tau_c3: float
-    v_c: float
-    k1: float
-    k2: float
-    k3: float
-    d1: float
-    d2: float
-    d3: float
-    q_rest1: float
-    q_rest2: float
-    q_rest3: float
+class _ArmParamsBase:
+    """Methods of ArmParams; its fields are generated from PARAMETERS below."""
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            v = getattr(self, f.name)
+        # Finite first, then each bound in turn: the same order as arm_check_params in model.c.
+        for name in PARAMETER_NAMES:
+            v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ValueError(f"arm parameter {f.name}: expected a finite number, got {v!r}")
-        for name in ("l1", "l2", "l3", "v_c"):
+                raise ValueError(f"arm parameter {name}: expected a finite number, got {v!r}")
+        for name in _POSITIVE:
             if getattr(self, name) <= 0:
                 raise ValueError(f"arm parameter {name}: expected > 0, got {getattr(self, name)}")
-        for name in ("m1", "m2", "m3", "I1", "I2", "I3", "m_motor2", "m_motor3", "m_ee",
-                     "J_rotor1", "J_rotor2", "J_rotor3", "b1", "b2", "b3",
-                     "tau_c1", "tau_c2", "tau_c3", "k1", "k2", "k3", "d1", "d2", "d3"):
+        for name in _NONNEG:
             if getattr(self, name) < 0:
                 raise ValueError(f"arm parameter {name}: expected >= 0, got {getattr(self, name)}")
 
@@ -172,6 +142,34 @@ class ArmParams:
         s = np.stack([m * cx + tip * L, m * cy], axis=1)
         Ij = Ic + m * (cx**2 + cy**2) + tip * L**2 + rotor
         return {"L": L, "mu": mu, "s": s, "Ij": Ij}
+
+
+_POSITIVE = tuple(p.name for p in PARAMETERS if p.bound == "positive")
+_NONNEG = tuple(p.name for p in PARAMETERS if p.bound == "nonneg")
+
+# One float field per entry of PARAMETERS, keyword-only, frozen. Generated, so static type
+# checkers and IDEs do not see the field names (they treat attribute access as dynamic).
+ArmParams = make_dataclass(
+    "ArmParams", [(p.name, float) for p in PARAMETERS], bases=(_ArmParamsBase,),
+    namespace={"__doc__": "Values for every entry of PARAMETERS (SI units).", "__module__": __name__},
+    frozen=True, kw_only=True)
+
+
+def check_arm_overrides(name: str, values: dict) -> dict[str, float]:
+    """A table of NAME = number overrides as floats; `SettingError` naming `name` otherwise."""
+    from plants.fields import SettingError
+
+    out = {}
+    for k, v in values.items():
+        if k not in PARAMETER_NAMES:
+            raise SettingError(name, f"unknown arm parameter {k!r}; expected one of "
+                               + ", ".join(PARAMETER_NAMES))
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise SettingError(f"{name}.{k}", f"expected a number, got {v!r}")
+        if not math.isfinite(v):
+            raise SettingError(f"{name}.{k}", f"expected a finite number, got {v!r}")
+        out[k] = float(v)
+    return out
 
 
 def parse_overrides(items: list[str] | None) -> dict[str, float]:

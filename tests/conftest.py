@@ -60,7 +60,7 @@ def wire(virtual_bus):
     """A stand-in plant (thread) and a connected controller on a private virtual bus,
     the FMU reset to the demo's x0. Yields (plant, controller, bus spec)."""
     from can_bridge.controller_node import ControllerNode
-    from can_bridge.demo import X0
+    from plants.params import X0
     from can_bridge.plant_node import PlantNode
 
     plant = PlantNode(virtual_bus, x0=X0).start()

@@ -1,6 +1,5 @@
 /* Equations of motion of the three-link arm: exactly docs/physics.md. */
 #include <math.h>
-#include <stddef.h>
 
 #include "model.h"
 
@@ -43,27 +42,18 @@ void arm_lump(const double p[ARM_N_PARAMS], ArmConst *c) {
 }
 
 int arm_check_params(const double p[ARM_N_PARAMS], const char **why) {
-    static const int positive[] = {ARM_P_l1, ARM_P_l2, ARM_P_l3, ARM_P_v_c};
-    /* Everything that is a mass, an inertia or a dissipative/elastic coefficient. */
-    static const int nonnegative[] = {
-        ARM_P_m1, ARM_P_m2, ARM_P_m3, ARM_P_I1, ARM_P_I2, ARM_P_I3,
-        ARM_P_m_motor2, ARM_P_m_motor3, ARM_P_m_ee,
-        ARM_P_J_rotor1, ARM_P_J_rotor2, ARM_P_J_rotor3,
-        ARM_P_b1, ARM_P_b2, ARM_P_b3, ARM_P_tau_c1, ARM_P_tau_c2, ARM_P_tau_c3,
-        ARM_P_k1, ARM_P_k2, ARM_P_k3, ARM_P_d1, ARM_P_d2, ARM_P_d3};
-    size_t i;
     int j;
-    const size_t npos = sizeof(positive) / sizeof(positive[0]);
-    const size_t nneg = sizeof(nonnegative) / sizeof(nonnegative[0]);
 
+    /* Finite first, then positive, then non-negative: the order of ArmParams' checks, so
+     * both name the same parameter when several are bad. Bounds: arm_params.h. */
     for (j = 0; j < ARM_N_PARAMS; j++) {
         if (!isfinite(p[j])) { *why = "must be finite"; return j; }
     }
-    for (i = 0; i < npos; i++) {
-        if (!(p[positive[i]] > 0.0)) { *why = "must be > 0"; return positive[i]; }
+    for (j = 0; j < ARM_N_PARAMS; j++) {
+        if (arm_param_bound[j] == ARM_BOUND_POSITIVE && !(p[j] > 0.0)) { *why = "must be > 0"; return j; }
     }
-    for (i = 0; i < nneg; i++) {
-        if (!(p[nonnegative[i]] >= 0.0)) { *why = "must be >= 0"; return nonnegative[i]; }
+    for (j = 0; j < ARM_N_PARAMS; j++) {
+        if (arm_param_bound[j] == ARM_BOUND_NONNEG && !(p[j] >= 0.0)) { *why = "must be >= 0"; return j; }
     }
     *why = "";
     return -1;

@@ -11,7 +11,7 @@ from controller.direct import solve_lqr_direct
 from controller.hiloc import HILOC, HILOCSettings, OnlineStep, offline_sweep
 from controller.problem import ArmReachProblem, ArmDiscreteModel, LinearModel, LQRProblem
 from controller.sweep import BackwardScan, Linearization
-from harness.inprocess import LTIPlant, run_method, run_trial
+from harness.inprocess import LTIPlant, run_method, simulate_trial
 from plants.arm import ArmModel
 from plants.lti import LTIFamily
 from plants.params import NOMINAL
@@ -240,7 +240,7 @@ def test_rejected_trial_keeps_reference_halves_alpha_reuses_sweep(reset_coupling
         ref, alpha = h.U_ref, h.alpha
         h.next_policy()
         sweep = h.sweep
-        X, U = run_trial(plant, h._policy, prob)
+        X, U = simulate_trial(plant, h._policy, prob)
         out = h.finish_trial(X, U)
         if ref is not None and not out.accepted and not h.done:
             seen_reject = True

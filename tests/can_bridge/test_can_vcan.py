@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from can_bridge import codec
-from can_bridge.demo import PDStep, X0, settled
+from controller.pd import PDStep, settled
+from plants.params import X0
 
 pytestmark = pytest.mark.vcan
 T = 1e-3
@@ -22,10 +23,10 @@ T = 1e-3
 def vcan_plant():
     """`hil plant` in its own process on vcan0, tolerant of UML's scheduling hiccups in
     real time (a drive faults only after 1000 SYNCs without a setpoint)."""
-    from can_bridge.cli import start_plant_process, stop_plant_process
+    from can_bridge.rig import PlantProcess, start_plant_process, stop_plant_process
 
     spec = "socketcan:vcan0"
-    proc = start_plant_process(spec, T, ["--rpdo-timeout", "1000"])
+    proc = start_plant_process(PlantProcess(bus=spec, period=T, rpdo_timeout=1000))
     try:
         yield spec, proc
     finally:
@@ -54,7 +55,7 @@ def rpdos_received(c, rx0, expected, timeout=2.0):
 
 
 def bench(c, index, fmt="<I"):
-    return c._sdo_read(codec.BENCH_NODE, index, fmt=fmt)
+    return c.sdo_read(codec.BENCH_NODE, index, fmt=fmt)
 
 
 def test_lockstep_two_processes_matches_the_virtual_bus(ctl, virtual_bus):
@@ -109,7 +110,7 @@ def test_realtime_two_processes(ctl):
 
 def test_ground_truth_and_ideal_sensing_across_processes(vcan_plant):
     from can_bridge.controller_node import ControllerNode
-    from can_bridge.plant_node import TruthListener
+    from can_bridge.truth import TruthListener
 
     spec, _ = vcan_plant
     listener = TruthListener(spec)

@@ -17,7 +17,7 @@ from harness.config import Config, load
 from harness.session import Session
 from plants.errors import UserError
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 HIL = [sys.executable, "-m", "harness.cli"]
 
 

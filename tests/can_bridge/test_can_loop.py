@@ -9,8 +9,10 @@ import pytest
 from can_bridge import codec
 from can_bridge.cia402 import State
 from can_bridge.controller_node import ControllerNode, DriveError
-from can_bridge.demo import PDStep, X0, settled
-from can_bridge.plant_node import PlantNode, TruthRecorder
+from can_bridge.plant_node import PlantNode
+from can_bridge.truth import TruthRecorder
+from controller.pd import PDStep, settled
+from plants.params import X0
 from plants.errors import UserError
 from plants.params import TORQUE_LIMIT
 
@@ -131,7 +133,7 @@ def test_reset_to_a_given_x0_over_sdo(wire):
     rec = ctl.run(zero_policy, 5, x0_hint=x0)
     np.testing.assert_allclose(truth.take()["x"][0], x0)
     np.testing.assert_allclose(rec.x[0, :3], x0[:3], atol=codec.COUNT / 2)
-    assert ctl._sdo_read(codec.BENCH_NODE, 0x2005, fmt="<I") == 5
+    assert ctl.sdo_read(codec.BENCH_NODE, 0x2005, fmt="<I") == 5
     assert plant.stats["resets"] >= 2
 
 
@@ -239,7 +241,8 @@ def test_frames_with_bad_length_are_counted_and_ignored(wire):
 
 
 def test_plant_counts_bad_rpdo_and_never_uses_it(wire, virtual_bus):
-    from can_bridge.bus import make_port, open_bus
+    from can_bridge.bus import open_bus
+    from can_bridge.ports import make_port
 
     plant, ctl, _ = wire
     rogue = open_bus(virtual_bus)
@@ -252,7 +255,8 @@ def test_plant_counts_bad_rpdo_and_never_uses_it(wire, virtual_bus):
 
 
 def test_rpdo_timeout_faults_with_emcy(wire, virtual_bus):
-    from can_bridge.bus import make_port, open_bus
+    from can_bridge.bus import open_bus
+    from can_bridge.ports import make_port
 
     plant, ctl, _ = wire
     ctl.enable()
@@ -329,7 +333,7 @@ def test_mode_other_than_cst_is_refused(wire):
 
     _, ctl, _ = wire
     with pytest.raises(DriveError, match="refused"):
-        ctl._sdo_write(1, 0x6060, struct.pack("<b", 8))
+        ctl.sdo_write(1, 0x6060, struct.pack("<b", 8))
 
 
 def test_connect_without_a_plant_is_a_clear_error(virtual_bus):

@@ -1,4 +1,4 @@
-"""The closed-loop demo over the wire: a joint-space PD that holds x0, then steps in q.
+"""The closed-loop demo (`hil loop`): a joint-space PD that holds x0, then steps in q.
 
     u_j = clip(Kp (q_ref(t_j) - q_j) - Kd qd_j, -TORQUE_LIMIT, TORQUE_LIMIT)
     q_ref(t) = q0 for t < t_step, q0 + step afterwards
@@ -22,12 +22,13 @@ from plants.params import Q0, TORQUE_LIMIT
 
 OMEGA = 2 * math.pi * 2.5
 STEP = (0.1, -0.1, 0.1)
-X0 = tuple(Q0) + (0.0, 0.0, 0.0)
 SETTLE_TOL = 0.02   # rad
 
 
 class PDStep:
     """policy(j, x) -> u for the demo (a callable object so its parameters are visible)."""
+
+    updates = None
 
     def __init__(self, period: float, t_step: float = 0.5, step: Sequence[float] = STEP,
                  q0: Sequence[float] = Q0, kp=None, kd=None,

@@ -5,6 +5,7 @@ import can
 import pytest
 
 from can_bridge import bus as canbus
+from can_bridge.ports import VirtualPort, make_port, set_scheduling
 from plants.errors import UserError
 
 
@@ -62,8 +63,8 @@ def test_virtual_bus_delivers_only_what_filters_accept(virtual_bus):
     b = canbus.open_bus(virtual_bus, filters=[0x181, 0x080])
     plain = can.Bus(interface="virtual", channel=virtual_bus.split(":", 1)[1])  # python-can's own
     try:
-        pa, pb = canbus.make_port(a), canbus.make_port(b)
-        assert isinstance(pb, canbus.VirtualPort)
+        pa, pb = make_port(a), make_port(b)
+        assert isinstance(pb, VirtualPort)
         for fid in (0x181, 0x182, 0x080):
             pa.send(fid, b"\x01\x02")
         assert [pb.recv(0.1)[0] for _ in range(2)] == [0x181, 0x080]
@@ -89,9 +90,9 @@ def test_port_counts_and_frame_hook(virtual_bus):
     a = canbus.open_bus(virtual_bus)
     b = canbus.open_bus(virtual_bus)
     try:
-        pa = canbus.make_port(a, on_frame=lambda m, d: seen.append((d, m.arbitration_id,
+        pa = make_port(a, on_frame=lambda m, d: seen.append((d, m.arbitration_id,
                                                                      bytes(m.data))))
-        pb = canbus.make_port(b, on_frame=lambda m, d: seen.append((d, m.arbitration_id,
+        pb = make_port(b, on_frame=lambda m, d: seen.append((d, m.arbitration_id,
                                                                      bytes(m.data))))
         pa.send_many([(0x201, b"\x0f\x00\x00\x00"), (0x080, b"\x01")])
         assert pb.recv(0.1) == (0x201, b"\x0f\x00\x00\x00")
@@ -107,6 +108,6 @@ def test_port_counts_and_frame_hook(virtual_bus):
 
 
 def test_scheduling_policy_names():
-    canbus.set_scheduling("default")
+    set_scheduling("default")
     with pytest.raises(UserError, match="expected one of"):
-        canbus.set_scheduling("fifo")
+        set_scheduling("fifo")

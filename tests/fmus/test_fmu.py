@@ -453,7 +453,7 @@ def test_docs_parameter_table_matches_params_py():
     import re
     from pathlib import Path
 
-    text = (Path(__file__).resolve().parent.parent / "docs" / "fmu.md").read_text()
+    text = (Path(__file__).resolve().parents[2] / "docs" / "fmu.md").read_text()
     rows = {m[0]: m for m in re.findall(r"^\| `(\w+)` \| ([^|]+?) \| ([^|]+?) \| ([^|]+?) \|", text, re.M)}
     true, nominal = TRUE.as_dict(), NOMINAL.as_dict()
     for p in PARAMETERS:

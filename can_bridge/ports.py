@@ -1,0 +1,317 @@
+"""Ports (`make_port(bus)`): the per-frame hot path of one node. `send(id, data)` and
+`recv(timeout) -> (id, data) | None` avoid constructing `can.Message` objects; on
+SocketCAN they talk to the bus's raw socket directly (one syscall per frame, the receive
+timeout as SO_RCVTIMEO), which matters in slow-syscall environments such as the UML
+guest (python-can's generic recv costs ~8 syscalls there). A port counts frames in both
+directions and calls `on_frame(msg, direction)` ("tx"/"rx", `msg` a `can.Message` with a
+timestamp in seconds since the epoch) for every frame when a hook is set; without one
+nothing is built.
+"""
+from __future__ import annotations
+
+import errno
+import os
+import socket
+import struct
+import time
+from typing import Optional
+
+import can
+
+from can_bridge.bus import (CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG, ERROR_FRAME, FrameHook,
+                            VirtualBus)
+from can_bridge.settings import Scheduling
+from plants.errors import UserError
+
+_CAN_FRAME = struct.Struct("=IB3x8s")
+_TIMESPEC = struct.Struct("@ll")
+_CMSG_HDR = struct.Struct("@Nii")   # cmsg_len, cmsg_level, cmsg_type
+
+
+class Port:
+    """Hot path of one node on one bus: raw send/recv plus counters and a frame hook."""
+
+    def __init__(self, bus: can.BusABC, on_frame: Optional[FrameHook] = None) -> None:
+        self.bus = bus
+        self.on_frame = on_frame
+        self.tx = 0
+        self.rx = 0
+        self.error_frames = 0
+
+    # subclasses implement _send(id, data) and _recv(timeout) -> (id, data, ts) | None
+    def send(self, arb_id: int, data: bytes) -> None:
+        self._send(arb_id, data)
+        self.tx += 1
+        if self.on_frame is not None:
+            self.on_frame(can.Message(timestamp=time.time(), arbitration_id=arb_id, data=data,
+                                      is_extended_id=False, is_rx=False), "tx")
+
+    def send_many(self, frames) -> None:
+        """Send [(id, data), ...] in order (one syscall on SocketCAN)."""
+        for arb_id, data in frames:
+            self.send(arb_id, data)
+
+    def recv(self, timeout: Optional[float]) -> Optional[tuple[int, bytes]]:
+        """Next frame as (id, data), or None after `timeout` s. id is ERROR_FRAME for an
+        error/remote/extended frame (counted in `error_frames`, never a measurement)."""
+        r = self._recv(timeout)
+        if r is None:
+            return None
+        self.rx += 1
+        arb_id, data, ts = r
+        if arb_id == ERROR_FRAME:
+            self.error_frames += 1
+        if self.on_frame is not None:
+            self.on_frame(can.Message(timestamp=ts or time.time(),
+                                      arbitration_id=max(arb_id, 0), data=data,
+                                      is_extended_id=False, is_rx=True,
+                                      is_error_frame=arb_id == ERROR_FRAME), "rx")
+        return arb_id, data
+
+    def drain(self) -> int:
+        """Discard everything already received; returns how many frames."""
+        n = 0
+        while self._recv(0.0) is not None:
+            n += 1
+        return n
+
+    def _send(self, arb_id: int, data: bytes) -> None:
+        self.bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False))
+
+    def _recv(self, timeout):
+        msg = self.bus.recv(timeout)
+        if msg is None:
+            return None
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+            return (ERROR_FRAME, bytes(msg.data), msg.timestamp)
+        return (msg.arbitration_id, bytes(msg.data), msg.timestamp)
+
+
+class VirtualPort(Port):
+    def _send(self, arb_id: int, data: bytes) -> None:
+        self.bus.send_raw(arb_id, data)
+
+    def _recv(self, timeout):
+        return self.bus.recv_raw(timeout)
+
+
+class _MMsg:
+    """sendmmsg / recvmmsg through ctypes (Linux): many CAN frames per syscall."""
+
+    CTRL = 32   # cmsghdr (16) + struct timespec (16): SO_TIMESTAMPNS of each frame
+
+    def __init__(self, nmax: int, control: bool) -> None:
+        import ctypes
+
+        class iovec(ctypes.Structure):
+            _fields_ = [("base", ctypes.c_void_p), ("len", ctypes.c_size_t)]
+
+        class msghdr(ctypes.Structure):
+            _fields_ = [("name", ctypes.c_void_p), ("namelen", ctypes.c_uint32),
+                        ("iov", ctypes.c_void_p), ("iovlen", ctypes.c_size_t),
+                        ("control", ctypes.c_void_p), ("controllen", ctypes.c_size_t),
+                        ("flags", ctypes.c_int)]
+
+        class mmsghdr(ctypes.Structure):
+            _fields_ = [("hdr", msghdr), ("len", ctypes.c_uint)]
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        self.sendmmsg = libc.sendmmsg
+        self.recvmmsg = libc.recvmmsg
+        for f in (self.sendmmsg, self.recvmmsg):
+            f.restype = ctypes.c_int
+        self.sendmmsg.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_uint, ctypes.c_int]
+        self.recvmmsg.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_uint, ctypes.c_int,
+                                  ctypes.c_void_p]
+        self.ctypes = ctypes
+        self.n = nmax
+        self.buf = bytearray(16 * nmax)
+        self.ctrl = bytearray(self.CTRL * nmax)
+        cbuf = (ctypes.c_char * len(self.buf)).from_buffer(self.buf)
+        cctl = (ctypes.c_char * len(self.ctrl)).from_buffer(self.ctrl)
+        self._keep = (cbuf, cctl)
+        base, cbase = ctypes.addressof(cbuf), ctypes.addressof(cctl)
+        self.iov = (iovec * nmax)()
+        self.msgs = (mmsghdr * nmax)()
+        for i in range(nmax):
+            self.iov[i].base, self.iov[i].len = base + 16 * i, 16
+            h = self.msgs[i].hdr
+            h.iov, h.iovlen = ctypes.addressof(self.iov[i]), 1
+            if control:   # receive: room for the timestamp; send: none (EINVAL otherwise)
+                h.control, h.controllen = cbase + self.CTRL * i, self.CTRL
+        self.msgs_p = ctypes.addressof(self.msgs)
+
+
+MSG_WAITFORONE = 0x10000
+SCM_TIMESTAMPNS = 35
+
+
+class SocketcanPort(Port):
+    """Straight on python-can's SocketCAN socket: `send_many` puts a whole burst on the
+    wire with one sendmmsg, `recv` drains up to 32 frames per recvmmsg (kernel
+    timestamps included); the receive timeout is SO_RCVTIMEO (set only when it changes).
+    Falls back to one send/recv per frame where sendmmsg is unavailable."""
+
+    def __init__(self, bus: can.BusABC, on_frame: Optional[FrameHook] = None) -> None:
+        super().__init__(bus, on_frame)
+        self.sock: socket.socket = bus.socket
+        self.sock.settimeout(None)          # blocking; timeouts through SO_RCVTIMEO
+        self.fd = self.sock.fileno()
+        self._timeout: Optional[float] = -1.0
+        self._rx: list = []
+        self._rx_i = 0
+        try:
+            self._mm_tx = _MMsg(16, control=False)
+            self._mm_rx = _MMsg(32, control=True)
+        except (OSError, AttributeError):
+            self._mm_tx = self._mm_rx = None
+
+    def _set_timeout(self, timeout: Optional[float]) -> None:
+        t = 0.0 if timeout is None else max(timeout, 1e-6)
+        sec = int(t)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO,
+                             struct.pack("@ll", sec, int((t - sec) * 1e6)))
+        self._timeout = timeout
+
+    def _send(self, arb_id: int, data: bytes) -> None:
+        frame = _CAN_FRAME.pack(arb_id, len(data), data)
+        for attempt in range(200):
+            try:
+                self.sock.send(frame)
+                return
+            except OSError as exc:   # ENOBUFS: tx queue full on a real interface
+                if exc.errno != errno.ENOBUFS or attempt == 199:
+                    raise can.CanOperationError(f"send 0x{arb_id:03X}: {exc.strerror}") from exc
+                time.sleep(0.0001)
+
+    def send_many(self, frames) -> None:
+        mm = self._mm_tx
+        n = len(frames)
+        if mm is None or n < 2 or n > mm.n:
+            for arb_id, data in frames:
+                self.send(arb_id, data)
+            return
+        buf = mm.buf
+        for i, (arb_id, data) in enumerate(frames):
+            _CAN_FRAME.pack_into(buf, 16 * i, arb_id, len(data), data)
+        done = 0
+        attempt = 0
+        while done < n:
+            r = mm.sendmmsg(self.fd, mm.msgs_p + done * mm.ctypes.sizeof(mm.msgs[0]), n - done, 0)
+            if r < 0:
+                err = mm.ctypes.get_errno()
+                attempt += 1
+                if err in (errno.ENOBUFS, errno.EINTR, errno.EAGAIN) and attempt < 200:
+                    time.sleep(0.0001)
+                    continue
+                raise can.CanOperationError(f"sendmmsg: {os.strerror(err)}")
+            done += r
+        self.tx += n
+        if self.on_frame is not None:
+            ts = time.time()
+            for arb_id, data in frames:
+                self.on_frame(can.Message(timestamp=ts, arbitration_id=arb_id, data=data,
+                                          is_extended_id=False, is_rx=False), "tx")
+
+    def _recv(self, timeout):
+        rx = self._rx
+        if self._rx_i < len(rx):
+            r = rx[self._rx_i]
+            self._rx_i += 1
+            return r
+        mm = self._mm_rx
+        if mm is None:
+            return self._recv_one(timeout)
+        flags = MSG_WAITFORONE
+        if timeout is not None and timeout <= 0:
+            flags |= socket.MSG_DONTWAIT
+        elif timeout != self._timeout:
+            self._set_timeout(timeout)
+        while True:
+            n = mm.recvmmsg(self.fd, mm.msgs_p, mm.n, flags, None)
+            if n >= 0:
+                break
+            err = mm.ctypes.get_errno()
+            if err in (errno.EAGAIN, errno.EWOULDBLOCK):
+                return None
+            if err == errno.EINTR:   # a signal: its Python handler runs right here
+                continue
+            raise can.CanOperationError(f"recvmmsg: {os.strerror(err)}")
+        buf, ctrl, msgs = mm.buf, mm.ctrl, mm.msgs
+        out = []
+        for i in range(n):
+            ts = 0.0
+            h = msgs[i].hdr
+            if h.controllen >= 32 and _CMSG_HDR.unpack_from(ctrl, mm.CTRL * i)[2] == SCM_TIMESTAMPNS:
+                sec, nsec = _TIMESPEC.unpack_from(ctrl, mm.CTRL * i + 16)
+                ts = sec + nsec * 1e-9
+            h.controllen = mm.CTRL
+            if msgs[i].len != 16:
+                out.append((ERROR_FRAME, b"", ts))
+                continue
+            can_id, dlc, data = _CAN_FRAME.unpack_from(buf, 16 * i)
+            if can_id & (CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG):
+                out.append((ERROR_FRAME, data[:min(dlc, 8)], ts))
+            else:
+                out.append((can_id, data[:dlc], ts))
+        self._rx = out
+        self._rx_i = 1
+        return out[0]
+
+    def _recv_one(self, timeout):
+        try:
+            if timeout is not None and timeout <= 0:
+                buf, ts = self._recvmsg(socket.MSG_DONTWAIT)
+            else:
+                if timeout != self._timeout:
+                    self._set_timeout(timeout)
+                buf, ts = self._recvmsg(0)
+        except (BlockingIOError, socket.timeout):
+            return None
+        if len(buf) != 16:
+            return (ERROR_FRAME, b"", ts)
+        can_id, dlc, data = _CAN_FRAME.unpack(buf)
+        if can_id & (CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG):
+            return (ERROR_FRAME, data[:min(dlc, 8)], ts)
+        return (can_id, data[:dlc], ts)
+
+    def _recvmsg(self, flags: int):
+        buf, anc, _flags, _addr = self.sock.recvmsg(16, 64, flags)
+        ts = 0.0
+        for level, kind, cdata in anc:
+            if level == socket.SOL_SOCKET and len(cdata) >= _TIMESPEC.size:
+                sec, nsec = _TIMESPEC.unpack_from(cdata)
+                ts = sec + nsec * 1e-9
+        return buf, ts
+
+
+def make_port(bus: can.BusABC, on_frame: Optional[FrameHook] = None) -> Port:
+    if isinstance(bus, VirtualBus):
+        return VirtualPort(bus, on_frame)
+    if type(bus).__name__ == "SocketcanBus" and isinstance(getattr(bus, "socket", None),
+                                                           socket.socket):
+        return SocketcanPort(bus, on_frame)
+    return Port(bus, on_frame)
+
+
+def set_scheduling(policy: str) -> None:
+    """Scheduling policy of this process (inherited by processes it starts).
+
+    "default" leaves it alone. "batch" selects SCHED_BATCH: a task woken by a frame does
+    not preempt the running one, so a burst sent with one sendmmsg is received with one
+    recvmmsg instead of a context switch per frame. It pays on a single CPU (the UML
+    guest: ~400 -> ~280 us per lockstep step) and costs wake-up latency on a loaded
+    multi-core host; real-time deployments would rather use SCHED_FIFO and isolated CPUs
+    (not done here: the real-time SYNC loop spins, which would starve a FIFO plant on
+    the same CPU)."""
+    try:
+        policy = Scheduling(policy)
+    except ValueError:
+        raise UserError(f"scheduling policy {policy!r}: expected one of "
+                        + ", ".join(s.value for s in Scheduling)) from None
+    if policy == Scheduling.DEFAULT:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    except (AttributeError, OSError) as exc:
+        raise UserError(f"cannot select SCHED_BATCH: {exc}") from None

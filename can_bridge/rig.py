@@ -1,0 +1,229 @@
+"""One rig: the stand-in plant (or the real arm), the controller's node and ground truth.
+
+    with open_rig(RigSpec(wire, plant, period=1e-3, x0=X0, truth=True), on_frame=tap) as rig:
+        rig.ctl.reset_plant(x0); rec = rig.ctl.run(policy, n)
+        rig.truth.take()            # ground truth of that run (None without a bench)
+
+What `open_rig` brings up, from the spec alone:
+- `virtual` bus: the stand-in plant as a thread of this process (its step callback is
+  the ground truth);
+- another bus with `wire.start_plant`: `hil plant` as a child process, handed the whole
+  `PlantProcess` as one JSON blob; it dies with its parent (PR_SET_PDEATHSIG); ground truth
+  from its bench truth frames;
+- `start_plant = false`: whatever answers on the bus (the real robot), no ground truth.
+Then the controller connects (NMT, SDO mode 10, max torque) and the bench is configured.
+`hil run`, `hil loop` and the benches all use this one routine.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+import json
+import os
+import signal
+import subprocess
+import sys
+from typing import TYPE_CHECKING, Optional
+
+import numpy as np
+
+from can_bridge.bus import FrameHook, parse_spec
+from can_bridge.settings import PlantSettings, Scheduling, SetpointTiming, WireSettings
+from plants.errors import UserError
+from plants.params import X0
+
+if TYPE_CHECKING:
+    from can_bridge.controller_node import ControllerNode
+    from can_bridge.plant_node import PlantNode
+    from can_bridge.truth import TruthListener, TruthRecorder
+
+
+class NullPlant:
+    """A plant without physics (x stays where it is): isolates the wire's cost."""
+
+    def __init__(self, step: float = 1e-3) -> None:
+        self.step_size = step
+        self.time = 0.0
+        self.x = np.zeros(6)
+
+    def reset(self, x0=None):
+        self.x = np.zeros(6) if x0 is None else np.asarray(x0, dtype=float).copy()
+        self.time = 0.0
+        return self.x.copy()
+
+    def step(self, tau):
+        self.time += self.step_size
+        return self.x.copy()
+
+    def close(self) -> None:
+        pass
+
+
+@dataclass(frozen=True)
+class PlantProcess:
+    """Everything a stand-in plant node is made from (what a `hil plant` child receives)."""
+
+    bus: str
+    period: float = 1e-3
+    plant: PlantSettings = field(default_factory=PlantSettings)
+    setpoint_timing: SetpointTiming = SetpointTiming.IDEAL
+    x0: Optional[tuple] = None
+    truth_stream: bool = False
+    sync_timeout: float = 1.0
+    rpdo_timeout: int = 10
+    null_plant: bool = False
+    sched: Scheduling = Scheduling.DEFAULT
+
+    def to_json(self) -> str:
+        d = asdict(self)
+        d["plant"] = self.plant.as_dict()
+        return json.dumps(d)   # floats as shortest round-trip text: the period arrives exact
+
+    @classmethod
+    def from_json(cls, text: str) -> "PlantProcess":
+        try:
+            d = json.loads(text)
+            d["plant"] = PlantSettings(**d["plant"])
+            d["setpoint_timing"] = SetpointTiming(d["setpoint_timing"])
+            d["sched"] = Scheduling(d["sched"])
+            d["x0"] = None if d["x0"] is None else tuple(d["x0"])
+            return cls(**d)
+        except (ValueError, KeyError, TypeError) as exc:
+            raise UserError(f"plant specification: not a valid blob ({exc})") from None
+
+    def node(self, on_step=None, on_frame: Optional[FrameHook] = None):
+        """The PlantNode of this specification (not started)."""
+        from can_bridge.plant_node import PlantNode
+
+        p = self.plant
+        return PlantNode(self.bus, NullPlant(self.period) if self.null_plant else None,
+                         fmu=p.fmu or None, params=p.params, x0=self.x0, period=self.period,
+                         setpoint_timing=self.setpoint_timing, sync_timeout=self.sync_timeout,
+                         rpdo_timeout=self.rpdo_timeout, truth_stream=self.truth_stream,
+                         encoder_noise=p.encoder_noise, seed=p.seed, on_step=on_step,
+                         on_frame=on_frame)
+
+
+def _die_with_parent() -> None:   # runs in the child between fork and exec
+    try:
+        import ctypes
+        ctypes.CDLL(None).prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
+    except Exception:
+        pass
+
+
+def start_plant_process(spec: PlantProcess, quiet: bool = True) -> subprocess.Popen:
+    """`hil plant` as a child process (python -m can_bridge.cli plant --spec-json ...)."""
+    cmd = [sys.executable, "-m", "can_bridge.cli", "plant", "--spec-json", spec.to_json()]
+    env = dict(os.environ)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL if quiet else None,
+                            stderr=None, preexec_fn=_die_with_parent)
+
+
+def stop_plant_process(proc: subprocess.Popen, timeout: float = 5.0) -> int:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
+
+
+@dataclass(frozen=True)
+class RigSpec:
+    """A rig: how to talk to the arm, the stand-in hardware, the control period and x0."""
+
+    wire: WireSettings = field(default_factory=WireSettings)
+    plant: PlantSettings = field(default_factory=PlantSettings)
+    period: float = 1e-3
+    x0: tuple = X0
+    truth: bool = False            # collect ground truth beside every run
+    rpdo_timeout: int = 10         # of the stand-in drives (benchmarks raise it)
+    null_plant: bool = False       # stand-in without physics (benchmarks of the wire)
+    sched: Scheduling = Scheduling.DEFAULT
+    controller: dict = field(default_factory=dict)   # extra ControllerNode options
+
+    def plant_process(self, bus: str, truth_stream: bool) -> PlantProcess:
+        return PlantProcess(bus=bus, period=self.period, plant=self.plant,
+                            setpoint_timing=self.wire.setpoint_timing,
+                            x0=tuple(self.x0), truth_stream=truth_stream,
+                            rpdo_timeout=self.rpdo_timeout, null_plant=self.null_plant,
+                            sched=self.sched)
+
+
+@dataclass
+class Rig:
+    spec: RigSpec
+    ctl: Optional[ControllerNode]
+    plant: Optional[PlantNode] = None           # the stand-in, in this process
+    proc: Optional[subprocess.Popen] = None     # the stand-in, in a child process
+    truth: Optional[TruthRecorder | TruthListener] = None   # None: no ground truth
+
+    def close(self) -> None:
+        try:
+            if self.ctl is not None:
+                self.ctl.close()
+        finally:
+            if self.truth is not None:
+                self.truth.close()
+            if self.plant is not None:
+                self.plant.close()
+            if self.proc is not None:
+                stop_plant_process(self.proc)
+
+    def __enter__(self) -> "Rig":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def open_rig(spec: RigSpec, on_frame: Optional[FrameHook] = None) -> Rig:
+    """Bring the rig up (see the module docstring); a clear UserError if it cannot be."""
+    from can_bridge.controller_node import ControllerNode
+
+    w = spec.wire
+    bus = parse_spec(w.bus)
+    if bus.is_virtual and not w.start_plant:
+        raise UserError("--no-plant: the virtual bus lives in this process, so its plant must too")
+    rig = Rig(spec, None)
+    try:
+        if bus.is_virtual:
+            rig.plant = spec.plant_process(bus.text, truth_stream=False).node().start()
+            if spec.truth:
+                from can_bridge.truth import TruthRecorder
+                rig.truth = TruthRecorder(rig.plant)
+        elif w.start_plant:
+            rig.proc = start_plant_process(spec.plant_process(bus.text, truth_stream=spec.truth))
+        options = dict(period=spec.period, timing=w.timing, sensing=w.sensing,
+                       estimator=w.estimator, bandwidth=w.bandwidth,
+                       measure_timeout=w.measure_timeout, on_frame=on_frame)
+        rig.ctl = ControllerNode(bus, **{**options, **spec.controller})
+        try:
+            rig.ctl.connect(timeout=30.0 if rig.proc else 5.0,
+                            bench=None if w.start_plant else False)
+        except UserError:
+            if rig.proc is not None and rig.proc.poll() is not None:
+                raise UserError(f"the plant process exited with status {rig.proc.returncode} "
+                                "before it answered") from None
+            raise
+        if rig.ctl.has_bench:
+            rig.ctl.configure_bench(setpoint_timing=w.setpoint_timing,
+                                    truth_stream=True if (rig.proc and spec.truth) else None)
+            if rig.proc is not None and spec.truth:
+                from can_bridge.truth import TruthListener
+                rig.truth = TruthListener(bus.text)
+    except BaseException:
+        rig.close()
+        raise
+    return rig
+
+
+def rig_for(bus: str, **changes) -> RigSpec:
+    """A RigSpec with the default wire on `bus`, other fields as given (tests, benches)."""
+    wire = changes.pop("wire", {})
+    return replace(RigSpec(), wire=WireSettings(**{**WireSettings().as_dict(), "bus": bus, **wire}),
+                   **changes)

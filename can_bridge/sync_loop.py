@@ -1,0 +1,292 @@
+"""The controller's SYNC loop: one trial of n steps on the hot path (see controller_node).
+
+For j = 0..n: send SYNC j (lockstep: in one burst after step j-1's setpoints), collect the
+answer (encoder frames carrying the SYNC counter, bench truth, the drives' TPDOs, which
+close the burst), judge it, estimate x_j, call the policy, clamp, encode and send (or
+queue for the next burst). A fault raises `Abort`; the caller makes the drives safe.
+Per-frame work is kept to dictionary look-ups and struct unpacking: this is the 1 kHz path.
+"""
+from __future__ import annotations
+
+import math
+import time
+import traceback
+
+import numpy as np
+
+from can_bridge import codec
+from can_bridge.bus import ERROR_FRAME
+from can_bridge.cia402 import CW_ENABLE_OPERATION, is_fault, is_operation_enabled
+from can_bridge.record import MissReason, RunRecord
+from can_bridge.settings import Sensing, Timing
+from plants.params import TORQUE_LIMIT
+
+
+class Abort(Exception):
+    """A fault that ends the run: the message says which step and why."""
+
+
+class Answer:
+    """What arrived for one SYNC."""
+
+    __slots__ = ("encoders", "drives", "truth_mask", "fresh", "counts", "valid", "truth",
+                 "complete")
+
+    def __init__(self) -> None:
+        self.encoders = self.drives = self.truth_mask = 0   # bit masks of joints heard
+        self.fresh = False      # an encoder frame answering this SYNC has arrived
+        self.counts = [-1, -1, -1]
+        self.valid = [False, False, False]
+        self.truth = [math.nan] * 6
+        self.complete = False
+
+    def missing(self) -> list[str]:
+        out = [f"drive {k + 1}" for k in range(3) if not self.drives >> k & 1]
+        return out + [f"encoder {k + 1}" for k in range(3) if not self.encoders >> k & 1]
+
+
+def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, cnt: dict) -> None:
+    """The loop (see the module docstring); `node` is the ControllerNode (settings, port)."""
+    port = node.port
+    send, recv, send_many = port.send, port.recv, port.send_many
+    now = time.perf_counter
+    T = node.period
+    realtime = timing == Timing.REALTIME
+    ideal = node.sensing == Sensing.IDEAL
+    encoder_of = {fid: i for i, fid in enumerate(codec.ENCODER_IDS)}
+    drive_of = {fid: i for i, fid in enumerate(codec.DRIVE_TPDO_IDS)}
+    truth_of = {fid: i for i, fid in enumerate(codec.TRUTH_IDS)}
+    rpdo_ids = codec.DRIVE_RPDO_IDS
+    decode_encoder, decode_tpdo, decode_truth = (codec.decode_encoder, codec.decode_tpdo,
+                                                 codec.decode_truth)
+
+    def bad_length(j, fid, data):   # off the hot path: only for malformed frames
+        cnt["rx_bad_length"] += 1
+        if len(rec.errors) < 50:
+            rec.errors.append(f"SYNC {j}: CAN frame 0x{fid:03X} with {len(data)} data bytes ignored")
+
+    unit, lim = codec.TORQUE_UNIT, TORQUE_LIMIT
+    max_bad = node.max_bad_readings
+    bad_run = [0, 0, 0]     # consecutive unusable readings per encoder
+    missed_run = 0          # consecutive periods without a complete answer (real time)
+    late_frames: list[tuple[int, bytes]] = []   # real time: setpoints that missed their slot
+    outbox: list[tuple[int, bytes]] = []        # lockstep: setpoints for the next burst
+    est_x, q_meas, enc_raw, enc_status, enc_valid = (rec.x, rec.q_meas, rec.enc_raw,
+                                                     rec.enc_status, rec.enc_valid)
+    statusword, torque_actual, truth_x = rec.statusword, rec.torque_actual, rec.truth_x
+    spin = node.spin
+    lockstep_timeout = node.measure_timeout
+    t0 = now() + (2 * T if realtime else 0.0)
+    rec.t0 = t0
+    for j in range(n + 1):
+        c = j % codec.SYNC_COUNTER_MAX + 1
+        if realtime:
+            target = t0 + j * T
+            t_sync = now()
+            r = target - t_sync - spin
+            if r > 0:
+                time.sleep(r)
+                t_sync = now()
+            while t_sync < target:
+                t_sync = now()
+        else:
+            t_sync = now()
+        if outbox:   # lockstep: this step's setpoints, then the SYNC, in one burst
+            outbox.append((codec.SYNC_ID, bytes((c,))))
+            send_many(outbox)
+            cnt["tx_rpdo"] += len(outbox) - 1
+            outbox = []
+        else:
+            send(codec.SYNC_ID, bytes((c,)))
+        cnt["tx_sync"] += 1
+        rec.t_sync[j] = t_sync
+        if late_frames:    # late setpoints of the previous step: after this SYNC
+            send_many(late_frames)
+            cnt["tx_rpdo"] += len(late_frames)
+            rec.t_sent[j - 1] = now()
+            late_frames = []
+        # ---- collect the answer to SYNC j
+        deadline = t0 + (j + 1) * T if realtime else 0.0
+        left = deadline - t_sync   # the clock is read again only on a receive timeout
+        a = Answer()
+        while True:
+            if realtime:
+                if left <= 0:
+                    break
+                tmo = T   # power-of-two fractions of T: the socket timeout rarely changes
+                while tmo > left and tmo > T / 64:
+                    tmo *= 0.5
+                r = recv(tmo)
+                if r is None:
+                    left = deadline - now()
+                    continue
+            else:
+                r = recv(lockstep_timeout)
+                if r is None:
+                    break
+            fid, data = r
+            i = encoder_of.get(fid)
+            if i is not None:
+                if len(data) != 4:
+                    bad_length(j, fid, data)
+                    continue
+                e = decode_encoder(data)
+                if e.counter != c:
+                    cnt["rx_stale"] += 1
+                    continue
+                a.fresh = True
+                cnt["rx_encoder"] += 1
+                a.encoders |= 1 << i
+                a.counts[i] = e.angle
+                a.valid[i] = e.valid
+                enc_raw[j, i] = e.angle
+                enc_status[j, i] = e.status
+                enc_valid[j, i] = e.valid
+                continue
+            i = drive_of.get(fid)
+            if i is not None:
+                if len(data) != 4:
+                    bad_length(j, fid, data)
+                    continue
+                if not a.fresh:   # drive frames close a burst: an older SYNC's
+                    cnt["rx_stale"] += 1
+                    continue
+                sw, ta = decode_tpdo(data)
+                cnt["rx_tpdo"] += 1
+                statusword[j, i] = sw
+                torque_actual[j, i] = ta * unit
+                a.drives |= 1 << i
+                if a.drives == 7:
+                    a.complete = True
+                    break
+                continue
+            i = truth_of.get(fid)
+            if i is not None:
+                if len(data) != 8:
+                    bad_length(j, fid, data)
+                    continue
+                if not a.fresh:
+                    cnt["rx_stale"] += 1
+                    continue
+                a.truth[i], a.truth[3 + i] = decode_truth(data)
+                cnt["rx_truth"] += 1
+                a.truth_mask |= 1 << i
+                continue
+            if fid == ERROR_FRAME:
+                cnt["rx_error_frames"] += 1
+            else:
+                cnt["rx_bad_id"] += 1
+                if len(rec.errors) < 50:
+                    rec.errors.append(f"SYNC {j}: unexpected CAN frame 0x{fid:03X} ignored")
+        t_meas = now()
+        # ---- judge the answer
+        if not a.complete:
+            if not realtime:
+                raise Abort(f"SYNC {j}: no complete answer within {lockstep_timeout:g} s "
+                            f"(missing: {', '.join(a.missing())})")
+            missed_run += 1
+            if j < n:
+                rec.miss[j], rec.miss_reason[j] = True, MissReason.NO_ANSWER
+            for k in range(3):      # the estimator still lives through this period
+                est.update(k, None)
+            if missed_run > node.max_missed:
+                raise Abort(f"SYNC {j}: {missed_run} consecutive periods without a complete "
+                            f"answer (missing: {', '.join(a.missing())})")
+            continue
+        missed_run = 0
+        rec.t_meas[j] = t_meas
+        for k in range(3):
+            st = statusword[j, k]
+            if not is_operation_enabled(st):
+                if is_fault(st):
+                    raise Abort(f"SYNC {j}: drive {k + 1} in Fault (statusword 0x{st:04X})"
+                                + node.last_emcy(codec.DRIVE_NODES[k]))
+                raise Abort(f"SYNC {j}: drive {k + 1} not in Operation enabled "
+                            f"(statusword 0x{st:04X})")
+        valid = a.valid
+        for k in range(3):
+            if not a.encoders >> k & 1:
+                cnt["lost_readings"] += 1
+                valid[k] = False
+            elif not valid[k]:
+                cnt["invalid_readings"] += 1
+        for k in range(3):
+            if valid[k]:
+                bad_run[k] = 0
+                continue
+            bad_run[k] += 1
+            if not ideal and bad_run[k] > max_bad:
+                why = ("lost" if not a.encoders >> k & 1 else
+                       f"invalid (status 0x{int(enc_status[j, k]):02X})")
+                raise Abort(f"SYNC {j}: encoder {k + 1} reading {why}")
+        # ---- state estimate
+        qd = [0.0, 0.0, 0.0]
+        q = [0.0, 0.0, 0.0]
+        for k in range(3):
+            z = unwrap.update(k, a.counts[k]) if valid[k] else None
+            if z is not None:
+                q_meas[j, k] = z
+            q[k], qd[k] = est.update(k, z)
+        if ideal:
+            if a.truth_mask != 7:
+                if realtime:
+                    missed_run += 1
+                    if j < n:
+                        rec.miss[j], rec.miss_reason[j] = True, MissReason.NO_TRUTH
+                    continue
+                raise Abort(f"SYNC {j}: bench truth frames missing (ideal sensing)")
+            truth_x[j] = a.truth
+            x = np.array(a.truth)
+        else:
+            x = np.array(q + qd)
+        est_x[j] = x
+        rec.measured[j] = True
+        if j == n:
+            break
+        if realtime and t_meas >= deadline:
+            rec.miss[j], rec.miss_reason[j] = True, MissReason.ANSWER_LATE
+            continue
+        # ---- policy
+        try:
+            u = policy(j, x)
+        except Exception as exc:
+            rec.exception = exc
+            rec.errors.append(traceback.format_exc(limit=5))
+            raise Abort(f"step {j}: policy raised {type(exc).__name__}: {exc}") from None
+        t_p = now()
+        rec.compute[j] = t_p - t_meas
+        try:
+            u0, u1, u2 = (float(v) for v in np.asarray(u, dtype=float).reshape(3))
+        except (TypeError, ValueError):
+            raise Abort(f"step {j}: policy returned {u!r}, expected 3 torques") from None
+        if not (math.isfinite(u0) and math.isfinite(u1) and math.isfinite(u2)):
+            raise Abort(f"step {j}: policy returned non-finite torques [{u0}, {u1}, {u2}]")
+        rec.u_policy[j] = (u0, u1, u2)
+        frames = []
+        for k, uk in enumerate((u0, u1, u2)):
+            if uk > lim:
+                uk, rec.clamped[j, k] = lim, True
+            elif uk < -lim:
+                uk, rec.clamped[j, k] = -lim, True
+            p = codec.torque_to_permille(uk)
+            rec.u[j, k] = p * unit
+            frames.append((rpdo_ids[k], codec.encode_rpdo(CW_ENABLE_OPERATION, p)))
+        if realtime and t_p >= deadline:
+            rec.miss[j], rec.miss_reason[j] = True, MissReason.POLICY_LATE
+            late_frames = frames
+            rec.steps_done += 1
+            continue
+        rec.steps_done += 1
+        if realtime:
+            send_many(frames)
+            cnt["tx_rpdo"] += 3
+            t_s = now()
+            rec.t_sent[j] = t_s
+            rec.slack[j] = deadline - t_s
+            if t_s > deadline:
+                rec.miss[j], rec.miss_reason[j] = True, MissReason.SEND_LATE
+        else:   # sent with the next SYNC (same burst, setpoints first)
+            outbox = frames
+            rec.t_sent[j] = t_p
+    if late_frames:   # late setpoints after the last SYNC: never applied, not sent
+        rec.errors.append("setpoints of the last step were late and not sent")
