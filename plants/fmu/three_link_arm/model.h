@@ -10,6 +10,12 @@
 
 #include "arm_params.h"
 
+/* Internal to the FMU: only the fmi3 functions are exported, so that several FMUs that
+ * share these names load side by side in one process. */
+#if defined __GNUC__ && __GNUC__ >= 4
+#pragma GCC visibility push(hidden)
+#endif
+
 #define ARM_NX 6
 #define ARM_NU 3
 #define ARM_NY 9
@@ -38,5 +44,9 @@ int arm_derivatives(const ArmConst *c, const double x[ARM_NX], const double u[AR
 int arm_rk4(const ArmConst *c, double x[ARM_NX], const double u[ARM_NU], double h, long n);
 
 void arm_outputs(const ArmConst *c, const double x[ARM_NX], double y[ARM_NY]);
+
+#if defined __GNUC__ && __GNUC__ >= 4
+#pragma GCC visibility pop
+#endif
 
 #endif
