@@ -1,27 +1,30 @@
 """The baselines, all on the same model as HIL-OC.
 
-- `algorithm1`: Algorithm 1 (model in the loop) to convergence: backward pass (12)-(13)
-  with the QP (15) at every step, forward prediction with the model, backtracking on
-  alpha (17).
+- `algorithm1`: Algorithm 1 (model in the loop) to convergence: the cLQR subproblem
+  (4)-(7) around the model's prediction, forward prediction with the model, a line
+  search on the step (17); stops when the projected-gradient residual is below `gtol`.
 - `FF`: Algorithm 1's solution applied open loop.
 - `FB`: Algorithm 1's solution plus the online QP (15) with alpha = 1 around the
   model-predicted trajectory (the locally optimal feedback).
-- `RTIMPC`: one Algorithm 1 iteration from the measured state per re-optimisation
-  (every `every` steps), warm-started, shrinking horizon; the plan runs open loop
-  between re-optimisations.
+- `RTIMPC` (controller.rti): Diehl's real-time iteration from the measured state.
 - `LinearMPC`: receding horizon n_t, from the measured state, for LTI models: the
   condensed box QP over the horizon, solved exactly by daqp with a warm start.
 
 Each is a one-trial `controller.method.Method`, as HIL-OC is, so one runner drives them all.
 
-Algorithm 1 taken literally can stall: its backward pass evaluates the feedback part of
-(15) on the *previous* iteration's state change dx^{i-1}, so near the optimum, or after a
-large step, the update it proposes is not a descent direction for any alpha. Detected as
-a failed line search (no decrease with alpha down to alpha_min) before convergence.
-Recovery: first drop dx^{i-1} (a pure projected-Newton step on the current prediction);
-if that fails too, run the update closed-loop in the model's forward pass (the QP sees
-the predicted dx of the new iterate, as Algorithm 2 does with the robot), which with the
-model as its own "plant" has Theorem 1's descent guarantee for small alpha.
+The subproblem step (`step`). "exact" (default) solves the subproblem (4)-(7) exactly, by
+the Riccati box QP of controller.riccati_qp (with the Gauss-Newton cost Hessian: on the
+cLQR the subproblem is the problem, one step reaches the optimum), then backtracks
+u + a du from a = 1. "paper" is the paper's backward pass (12)-(15): the QP (15) per
+step, with the feedback part evaluated on the *previous* iteration's state change
+dx^{i-1}; that is a block Gauss-Seidel sweep on the subproblem and converges linearly
+(measured on the cLQR n = 20, eigenvalues in [-0.5, 0.5], s = 0.4: the cost error falls
+by a factor of ~0.96 per iteration, a residual of 1e-2 after 200). Both have the same
+fixed point, so FF and FB do not depend on the choice once converged; "paper" is kept
+for comparison. It can also stall (no decrease for any alpha): then it first drops
+dx^{i-1} (a pure projected-Newton step on the current prediction), and if that fails
+too, runs the update closed-loop in the model's forward pass (the QP sees the predicted
+dx of the new iterate, as Algorithm 2 does with the robot).
 """
 from __future__ import annotations
 
@@ -33,7 +36,12 @@ from controller.boxqp import BoxQP, QPError
 from controller.direct import condense
 from controller.hiloc import OnlineStep, OpenLoop
 from controller.method import TrialOutcome
+from controller.riccati_qp import RiccatiBoxQP
+from controller.rti import RTIMPC, RTIPolicy, gauss_newton_qp  # noqa: F401 (RTI lives in controller.rti)
 from controller.sweep import Linearization, SweepData
+
+STEPS = ("exact", "paper")
+ROUNDING = 1e-13   # relative: below this a cost change is rounding (measured ~3e-14 on the arm)
 
 
 @dataclass
@@ -46,6 +54,12 @@ class Alg1Result:
     sweep: SweepData         # along (X, U) with du = 0: feeds FB
     recoveries: int = 0
     costs: list = field(default_factory=list)
+    residual: float = float("nan")   # projected-gradient residual at U (model problem)
+    reason: str = ""                  # why it stopped (the test that held, or the failure)
+
+    @property
+    def converged(self) -> bool:
+        return self.status == "converged"
 
 
 def projected_gradient_residual(problem, sweep: SweepData, U: np.ndarray) -> float:
@@ -68,10 +82,52 @@ def _closed_loop_pass(problem, model, lin: Linearization, alpha: float):
     return X, U
 
 
+def _residual(problem, lqp, U) -> float:
+    """Projected-gradient residual of U from the subproblem's data at du = 0 (its reduced
+    gradient there is the model problem's gradient: the exact discrete adjoint)."""
+    g = lqp.gradient(np.zeros((len(U) + 1, problem.n)), np.zeros_like(U))
+    return float(np.abs(U - np.clip(U - g, problem.lo, problem.hi)).max())
+
+
+def _paper_step(problem, model, lin, X, U, dX, cost, alpha, alpha_min, qp):
+    """The paper's (12)-(15) with its recoveries: (X, U, cost, dU, alpha, recoveries) or
+    None when no mode decreases the cost."""
+    recoveries = 0
+    for mode in ("literal", "no-dx", "closed-loop"):
+        a = alpha
+        while a >= alpha_min:
+            if mode == "closed-loop":
+                Xn, Un = _closed_loop_pass(problem, model, lin, a)
+                dU = Un - U
+            else:
+                dU, _ = lin.coupled(dX if mode == "literal" else np.zeros_like(dX), a,
+                                    problem.lo, problem.hi, qp)
+                Un = np.clip(U + dU, problem.lo, problem.hi)
+                Xn = model.rollout(problem.x0, Un)
+            cn = problem.cost(Xn, Un)
+            if cn < cost:
+                return Xn, Un, cn, dU, a, recoveries
+            a *= 0.5
+        recoveries += 1
+    return None
+
+
 def algorithm1(problem, model, U0: np.ndarray | None = None, hessian: str = "ddp",
-               max_iter: int = 200, eps_I: float = 1e-10, eps_u: float = 1e-7,
-               alpha_min: float = 1.0 / 4096, on_iter=None) -> Alg1Result:
-    """Algorithm 1 to convergence on the model (see the module docstring)."""
+               max_iter: int = 200, eps_I: float = 0.0, eps_u: float = 0.0,
+               alpha_min: float = 1.0 / 4096, on_iter=None, step: str = "exact",
+               gtol: float = 1e-9) -> Alg1Result:
+    """Algorithm 1 to convergence on the model (see the module docstring).
+
+    Converged: the projected-gradient residual |U - clip(U - grad)|_inf is at most
+    `gtol`, or (step "exact") the subproblem's predicted decrease, the Newton decrement,
+    is below the cost's rounding (ROUNDING |I|: on the arm the cost's last digits are
+    noise at ~3e-14 |I|, reached at a residual of ~1e-7 with Newton steps of ~5e-9 N m).
+    Otherwise `status` says why it stopped (budget, no descent, the paper's test);
+    `reason` and `residual` say how far it got. The paper's test (|dI| <= eps_I |I| and
+    sum_k |du_k| <= eps_u N) is off by default: with 1e-10 and 1e-7 it stopped the arm at
+    a residual of 3.8e-6."""
+    if step not in STEPS:
+        raise ValueError(f"Algorithm 1 step: expected one of {STEPS}, got {step!r}")
     N, m = problem.N, problem.m
     U = np.zeros((N, m)) if U0 is None else np.clip(np.asarray(U0, float), problem.lo, problem.hi)
     X = model.rollout(problem.x0, U)
@@ -80,30 +136,43 @@ def algorithm1(problem, model, U0: np.ndarray | None = None, hessian: str = "ddp
     qp = BoxQP(m)
     costs = [cost]
     alpha, recoveries, status, it = 1.0, 0, "iteration budget spent", 0
+    reason = ""
+    lower = upper = None
+    residual = float("nan")
     for it in range(1, max_iter + 1):
-        lin = Linearization(problem, model, X, U, hessian)
-        accepted = None
-        for mode in ("literal", "no-dx", "closed-loop"):
-            a = alpha
+        lqp = gauss_newton_qp(problem, model, X, U, 0)
+        residual = _residual(problem, lqp, U)
+        if residual <= gtol:
+            status, it = "converged", it - 1
+            reason = f"projected-gradient residual {residual:.1e} <= gtol {gtol:g}"
+            break
+        if step == "exact":
+            accepted = None
+            sol = RiccatiBoxQP(lqp).solve(np.zeros(problem.n), lower, upper)
+            lower, upper = sol.lower, sol.upper
+            decrement = -lqp.objective(sol.dx, sol.du)   # the subproblem's predicted decrease
+            if decrement <= ROUNDING * abs(cost):
+                status, it = "converged", it - 1
+                reason = (f"Newton decrement {decrement:.1e} below the cost's rounding "
+                          f"({ROUNDING:g} |I|), residual {residual:.1e}")
+                break
+            a = alpha   # twice the last accepted step: on stiff models each halving is a rollout
             while a >= alpha_min:
-                if mode == "closed-loop":
-                    Xn, Un = _closed_loop_pass(problem, model, lin, a)
-                    dU = Un - U
-                else:
-                    dU, _ = lin.coupled(dX if mode == "literal" else np.zeros_like(dX), a,
-                                        problem.lo, problem.hi, qp)
-                    Un = np.clip(U + dU, problem.lo, problem.hi)
-                    Xn = model.rollout(problem.x0, Un)
+                Un = np.clip(U + a * sol.du, problem.lo, problem.hi)
+                Xn = model.rollout(problem.x0, Un)
                 cn = problem.cost(Xn, Un)
                 if cn < cost:
-                    accepted = (Xn, Un, cn, dU, a)
+                    accepted = (Xn, Un, cn, Un - U, a)
                     break
                 a *= 0.5
-            if accepted:
-                break
-            recoveries += 1
+        else:
+            lin = Linearization(problem, model, X, U, hessian)
+            res = _paper_step(problem, model, lin, X, U, dX, cost, alpha, alpha_min, qp)
+            accepted = None if res is None else res[:5]
+            recoveries += 3 if res is None else res[5]
         if accepted is None:
-            status = "stalled: no descent in any mode (at a local optimum of the model problem)"
+            status = (f"stalled: no descent with a step of at least {alpha_min:g} "
+                      f"(projected-gradient residual {residual:.2e} > gtol {gtol:g})")
             break
         Xn, Un, cn, dU, a = accepted
         change = cost - cn
@@ -114,12 +183,14 @@ def algorithm1(problem, model, U0: np.ndarray | None = None, hessian: str = "ddp
         if on_iter:
             on_iter(it, cost, a)
         if change <= eps_I * abs(cost) and np.linalg.norm(dU, axis=1).sum() <= eps_u * N:
-            status = "converged"
+            status = "stopped: the paper's test (cost change and step below eps_I, eps_u)"
             break
     final = Linearization(problem, model, X, U, hessian).decoupled(np.zeros_like(U))
-    if status != "converged" and projected_gradient_residual(problem, final, U) < 1e-9:
-        status = "converged"
-    return Alg1Result(U, X, cost, it, status, final, recoveries, costs)
+    residual = projected_gradient_residual(problem, final, U)
+    if status != "converged" and residual <= gtol:
+        status, reason = "converged", f"projected-gradient residual {residual:.1e} <= gtol {gtol:g}"
+    reason = reason or f"{status}, projected-gradient residual {residual:.1e}"
+    return Alg1Result(U, X, cost, it, status, final, recoveries, costs, residual, reason)
 
 
 class _OneTrial:
@@ -168,55 +239,6 @@ class FB(_OneTrial):
     def next_policy(self):
         s = self.solution
         return OnlineStep(self.problem, s.sweep, s.X, s.U, 1.0)
-
-
-class RTIPolicy:
-    """Re-optimise every `every` steps from the measured state: one Algorithm 1
-    iteration (full step, alpha = 1) on the shrinking horizon, warm-started.
-
-    Each re-optimisation starts Algorithm 1 afresh from the measured state, so its
-    dx^{i-1} is zero (as Algorithm 1's dx^0); feeding it the difference between the new
-    prediction and the previous plan instead was measured 3.6x worse on the arm."""
-
-    updates = None
-
-    def __init__(self, problem, model, U_init: np.ndarray, every: int = 1, hessian: str = "ddp"):
-        self.problem, self.model = problem, model
-        self.U = np.array(U_init, float)
-        self.every = max(1, int(every))
-        self.hessian = hessian
-        self.qp = BoxQP(problem.m)
-        self.reopts = 0
-        self.failures = 0
-
-    def __call__(self, j: int, x: np.ndarray) -> np.ndarray:
-        if j % self.every == 0 and j < self.problem.N - 1:
-            self._reoptimise(j, np.asarray(x, float))
-        return self.U[j]
-
-    def _reoptimise(self, j, x):
-        tail = self.problem.tail(j, x)
-        Ut = self.U[j:]
-        Xt = self.model.rollout(x, Ut)
-        lin = Linearization(tail, self.model, Xt, Ut, self.hessian)
-        try:
-            dU, _ = lin.coupled(np.zeros_like(Xt), 1.0, tail.lo, tail.hi, self.qp)
-        except QPError:
-            self.failures += 1   # keep the plan: never send an unsolved update
-            return
-        self.U[j:] = np.clip(Ut + dU, tail.lo, tail.hi)
-        self.reopts += 1
-
-
-class RTIMPC(_OneTrial):
-    name = "RTI"
-
-    def __init__(self, problem, model, U_init: np.ndarray, every: int = 1, hessian: str = "ddp"):
-        super().__init__(problem)
-        self.model, self.U_init, self.every, self.hessian = model, U_init, every, hessian
-
-    def next_policy(self):
-        return RTIPolicy(self.problem, self.model, self.U_init, self.every, self.hessian)
 
 
 class LinearMPCPolicy:
