@@ -1,40 +1,75 @@
 """Algorithm 2 (HIL-OC) as its two halves, and the iteration over trials.
 
-- `offline_sweep`: along the *measured* trajectory of the last accepted trial, the
-  model's derivatives and the decoupled sweep (19)-(20) with the previous update du^{i-1}
-  (see controller.sweep for the discrete-time derivation).
+- offline, between trials, along the *measured* trajectory of the reference (the last
+  accepted trial): the model's derivatives and a backward sweep. Two sweeps (`sweep`):
+  "paper" is the decoupled (19)-(20) with the previous update du^{i-1} (controller.sweep);
+  "riccati" is the DDP backward pass of the same local problem (4)-(7): P is the Riccati
+  value Hessian P_k = Q_xx - K' H^-1 K on the free controls (box-DDP, Tassa et al. 2014)
+  instead of the Lyapunov sum (19). Both use the model only for A_k, B_k along the
+  measured states and both have the same fixed point (at du = 0, dx = 0 the QP's KKT
+  condition involves only h = l_u + B'p with p the adjoint). They differ in the step:
+  with the Lyapunov P the per-step QP is a preconditioned gradient step whose feedback
+  ignores that later controls will also move, and on the Section V cLQR the iteration's
+  spectral radius is 0.87-0.99 even with the exact model; the Riccati pass makes the QP
+  the exact minimiser of the local problem (one trial to the optimum of an exactly modelled
+  unconstrained LQ problem): `hil bench lqr`, trials to 0.5 % at s = 0.5, 14 instead of
+  more than 50. On the arm its gains need a Levenberg-Marquardt term (`mu0`, see
+  `RiccatiSweep.sweep`), and alpha scales only the feedforward (`feedback` "full", the DDP
+  line search): the Riccati value assumes the whole feedback, and with alpha scaling it
+  the iteration stalled (measured: cost 6.3 to 3.0 in 5 trials, then every trial rejected
+  down to alpha = 0.003).
 - `OnlineStep`: per sample j, from the measured x_j, the box QP (21) for du_j and
-  u_j = u_j^{i-1} + du_j (22). Everything but dx, one 3x6 (m x n) product and the QP is
+  u_j = u_j^{i-1} + du_j (22). Everything but dx, one m x n product and the QP is
   precomputed, so the step is a few microseconds.
 
-The iteration (`HILOC`) decides over trials. Alpha policy: the first trial after u^0
-uses alpha0 (1 by default, as the paper; `alpha_next` sets the alpha after the first
-accepted trial and `alpha_max` caps it). A trial whose measured cost does not decrease is rejected: the reference
-stays and alpha halves; the sweep is reused, except that its coupling term (20) with the
-previous update du^{i-1} is dropped (`reset_coupling`, one extra offline sweep, no extra
-trial). That term extrapolates the last update; once a step has failed, the
-extrapolation is what misleads, and without it h is the model's gradient, a descent
-direction for small alpha when the model is exact (Theorem 1). Measured on the Section V
-cLQR, this halves the trials at small s and turns stalls at alpha_min into convergence.
-After an accepted trial alpha recovers by `alpha_grow` after `alpha_patience` accepted
-trials in a row; the default grow = 1 keeps the last good alpha, because on both
-benchmark problems every regrowth bought a rejected trial later (`hil bench lqr` reports
-the trial counts). It stops when Algorithm 2's test holds (|dI| <= eps_I |I| and
+The iteration (`HILOC`) decides over trials with a step policy (controller.step_policy):
+"paper" (halve alpha on a rejected trial; Algorithm 2's rule) or "trust" (a trust region
+on alpha from the ratio of the measured to the predicted cost change, and a cap on the
+decrease the Riccati pass expects from the next step). A trial whose
+measured cost does not decrease is rejected: the reference stays; the sweep is reused,
+except that its coupling term (20) with the previous update du^{i-1} is dropped
+(`reset_coupling`, one extra offline sweep, no extra trial): that term extrapolates the
+last update, and once a step has failed the extrapolation is what misleads. `stop_margin`
+bounds a trial's risk: the policy asks its runner (`policy.stop`) to end a trial whose
+running cost exceeds (1 + stop_margin) times the reference's; the runner then hands
+`finish_trial` the steps it ran, and the trial is rejected. With `learning` the model's
+uncertain parameters are re-identified after every trial from all trials so far
+(controller.learning); the model is still used only for derivatives along the measured
+trajectory. It stops when Algorithm 2's test holds (|dI| <= eps_I |I| and
 sum_k ||du_k|| <= eps_u, on an accepted trial), when alpha falls below alpha_min
-(Theorem 2's alpha* = 0: the model cannot improve the plant any further), or when the
-trial budget is spent.
+(Theorem 2's alpha* = 0), or when the trial budget is spent.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import StrEnum
 import math
 
 import numpy as np
 
-from controller.boxqp import BoxQP
+from controller.boxqp import BoxQP, make_pd
 from controller.method import Hessian, TrialOutcome
-from controller.sweep import Linearization, SweepData
+from controller.step_policy import AlphaPolicy, Report, StopRule, make_policy
+from controller.sweep import Linearization, SweepData, floor_eigenvalues
 from plants.fields import Settings, SettingError, choice, flag, number
+
+
+class Feedback(StrEnum):
+    AUTO = "auto"          # the policy's own: paper -> alpha, trust -> full
+    ALPHA = "alpha"        # (21): alpha scales the feedback and the feedforward
+    FULL = "full"          # the DDP line search: alpha scales the feedforward only
+
+
+class Switch(StrEnum):
+    AUTO = "auto"          # the policy's own: on with trust, off with paper
+    ON = "on"
+    OFF = "off"
+
+
+class SweepKind(StrEnum):
+    AUTO = "auto"          # the policy's own: paper -> (19)-(20), trust -> riccati
+    PAPER = "paper"
+    RICCATI = "riccati"
 
 
 def offline_sweep(problem, model, X: np.ndarray, U: np.ndarray, dU: np.ndarray,
@@ -46,24 +81,153 @@ def offline_sweep(problem, model, X: np.ndarray, U: np.ndarray, dU: np.ndarray,
     return Linearization(problem, model, X, U, hessian, h_floor).decoupled(dU, coupling)
 
 
-class OnlineStep:
-    """u_j = policy(j, x_j) for one trial: QP (21) around the reference (X, U)."""
+# ---- the local quadratic model of a sweep, for predicted cost changes ---------------------
 
-    def __init__(self, problem, sweep: SweepData, X: np.ndarray, U: np.ndarray, alpha: float):
+@dataclass
+class LocalModel:
+    """Q-function pieces per step along the reference, with V_k(dx) = p_k'dx + 1/2 dx'P_k dx
+    the sweep's value: for any (P, p) with P_N = phi_xx, p_N = phi_x, summing the stage
+    costs plus V_{k+1}(A dx + B du) - V_k(dx) over k gives the model's second-order change
+
+        dI = sum_k qx'dx + qu'du + 1/2 dx'qxx dx + du'qux dx + 1/2 du'quu du
+
+    with qx = Q_x - p_k, qxx = Q_xx - P_k (both zero for the paper sweep without coupling).
+    Evaluated at the measured dx and the applied du, it needs no forward simulation."""
+
+    qx: np.ndarray    # (N, n)
+    qu: np.ndarray    # (N, m)
+    qxx: np.ndarray   # (N, n, n)
+    qux: np.ndarray   # (N, m, n)
+    quu: np.ndarray   # (N, m, m)
+
+    def predict(self, dX: np.ndarray, dU: np.ndarray) -> tuple[float, float]:
+        """(first-order, second-order) predicted change over the steps of dU."""
+        k = len(dU)
+        dx = dX[:k]
+        slope = float(np.einsum("ki,ki->", self.qx[:k], dx) + np.einsum("ki,ki->", self.qu[:k], dU))
+        quad = (0.5 * np.einsum("ki,kij,kj->", dx, self.qxx[:k], dx)
+                + np.einsum("ki,kij,kj->", dU, self.qux[:k], dx)
+                + 0.5 * np.einsum("ki,kij,kj->", dU, self.quu[:k], dU))
+        return slope, slope + float(quad)
+
+
+def _t(a):
+    return np.swapaxes(a, -1, -2)
+
+
+def paper_local_model(lin: Linearization, sweep: SweepData) -> LocalModel:
+    P, p = sweep.P, sweep.p
+    return LocalModel(
+        qx=lin.d.lx + (_t(lin.A) @ p[1:, :, None])[..., 0] - p[:-1],
+        qu=sweep.h,
+        qxx=lin.d.lxx + _t(lin.A) @ P[1:] @ lin.A - P[:-1],
+        qux=lin.K,
+        quu=lin.d.luu + _t(lin.B) @ lin.PB)
+
+
+def regularised(H: np.ndarray, luu: np.ndarray, mu: float, h_floor: float) -> np.ndarray:
+    """The QP Hessian: PD, plus mu l_uu (Levenberg-Marquardt, in the control cost's own
+    metric: mu I would erase the weighting of the controls), eigenvalues floored."""
+    if mu > 0:
+        H = H + mu * luu
+    H = make_pd(H)
+    return floor_eigenvalues(H, h_floor) if h_floor > 0 else H
+
+
+class RiccatiSweep:
+    """The DDP backward pass (box-DDP) along a measured reference: model derivatives once,
+    then `sweep(mu)` per regularisation (module docstring)."""
+
+    def __init__(self, problem, model, X: np.ndarray, U: np.ndarray, h_floor: float = 0.0):
+        if not 0.0 <= h_floor <= 1.0:
+            raise ValueError(f"h_floor: expected a value in [0, 1], got {h_floor}")
+        X, U = problem.check_trajectory(X, U, "reference")
+        self.problem, self.X, self.U, self.h_floor = problem, X, U, h_floor
+        self.A, self.B = model.jacobians(X, U)
+        self.d = problem.stage_derivs(X[:-1], U)
+        self.phix, self.phixx = problem.terminal_derivs(X[-1])
+
+    def sweep(self, mu: float = 0.0) -> tuple[SweepData, LocalModel]:
+        """The sweep with the QP Hessian Q_uu + mu I. mu is a Levenberg-Marquardt term in
+        the controls' own units, the same for every control: with a model that lacks the
+        plant's damping and stiffness, the unregularised Riccati gains destabilise the loop
+        (measured on the arm: every trial stopped, for any alpha), and a term relative to
+        l_uu or to diag(Q_uu) does not bound the gains of the cheap controls (measured: the
+        same)."""
+        prob, d = self.problem, self.d
+        A, B, U = self.A, self.B, self.U
+        N, m = U.shape
+        n = A.shape[1]
+        At, Bt = np.ascontiguousarray(_t(A)), np.ascontiguousarray(_t(B))
+        lb, ub = prob.lo - U, prob.hi - U
+        P = np.empty((N + 1, n, n))
+        p = np.empty((N + 1, n))
+        P[N], p[N] = self.phixx, self.phix
+        H = np.empty((N, m, m))
+        lm = LocalModel(np.empty((N, n)), np.empty((N, m)), np.empty((N, n, n)),
+                        np.empty((N, m, n)), np.empty((N, m, m)))
+        qp = BoxQP(m)
+        eye = np.eye(m)
+        dv = np.zeros(2)
+        floor = (lambda M: floor_eigenvalues(M, self.h_floor)) if self.h_floor > 0 else (lambda M: M)
+        for k in range(N - 1, -1, -1):
+            Pn, pn = P[k + 1], p[k + 1]
+            PA, PB = Pn @ A[k], Pn @ B[k]
+            Qx = d.lx[k] + At[k] @ pn
+            Qu = d.lu[k] + Bt[k] @ pn
+            Qxx = d.lxx[k] + At[k] @ PA
+            Quu = make_pd(0.5 * (d.luu[k] + Bt[k] @ PB + (d.luu[k] + Bt[k] @ PB).T))
+            Qux = d.lux[k] + Bt[k] @ PA
+            Hk = floor(Quu + mu * eye) if mu > 0 else floor(Quu)
+            # the full step at dx = 0 decides which controls the box clamps
+            du = -np.linalg.solve(Hk, Qu)
+            if np.all(du >= lb[k]) and np.all(du <= ub[k]):
+                Kf = -np.linalg.solve(Hk, Qux)
+            else:
+                du = qp.solve(Hk, Qu, lb[k], ub[k])
+                free = (du > lb[k]) & (du < ub[k])
+                Kf = np.zeros((m, n))
+                if free.any():
+                    Kf[free] = -np.linalg.solve(Hk[np.ix_(free, free)], Qux[free])
+            dv += (du @ Qu, 0.5 * du @ Quu @ du)
+            KQ = Kf.T @ Quu
+            Pk = Qxx + KQ @ Kf + Kf.T @ Qux + Qux.T @ Kf
+            P[k] = 0.5 * (Pk + Pk.T)
+            p[k] = Qx + KQ @ du + Kf.T @ Qu + Qux.T @ du
+            H[k] = Hk
+            lm.qx[k], lm.qu[k], lm.qxx[k], lm.qux[k], lm.quu[k] = Qx - p[k], Qu, Qxx - P[k], Qux, Quu
+        self.expected = dv     # the full step's expected change: alpha dv[0] + alpha^2 dv[1]
+        return SweepData(H, lm.qux, lm.qu, P, p), lm
+
+
+# ---- one trial's policies ----------------------------------------------------------------
+
+class OnlineStep:
+    """u_j = policy(j, x_j) for one trial: QP (21) around the reference (X, U). With a
+    `stop` rule, `self.stop` turns True once the running cost exceeds its limit."""
+
+    def __init__(self, problem, sweep: SweepData, X: np.ndarray, U: np.ndarray, alpha: float,
+                 stop: StopRule | None = None, feedback: float | None = None):
         if not 0.0 <= alpha <= 1.0:
             raise ValueError(f"alpha: expected a value in [0, 1], got {alpha}")
+        # (21) scales the whole b(dx) by alpha; `feedback` = 1 keeps the gain whole and
+        # scales only the feedforward h (the DDP line search)
+        kscale = alpha if feedback is None else feedback
         self.N = problem.N
         self.alpha = alpha
         self.xref = np.ascontiguousarray(X[:-1])
         self.uref = np.ascontiguousarray(U)
         self.H = np.ascontiguousarray(sweep.H)
-        self.aK = np.ascontiguousarray(alpha * sweep.K)
+        self.aK = np.ascontiguousarray(kscale * sweep.K)
         self.ah = np.ascontiguousarray(alpha * sweep.h)
         self.lb = np.ascontiguousarray(problem.lo - U)
         self.ub = np.ascontiguousarray(problem.hi - U)
         self.dU = np.zeros_like(self.uref)   # the updates applied, for the next sweep and the log
         self.updates = self.dU
         self.qp = BoxQP(U.shape[1])
+        self.rule = stop
+        self.stop = False          # the runner may end the trial after this step
+        self.stopped_at: int | None = None
 
     def __call__(self, j: int, x: np.ndarray) -> np.ndarray:
         if not 0 <= j < self.N:
@@ -74,13 +238,17 @@ class OnlineStep:
             raise ValueError(f"measured state at step {j}: expected finite values, got {x}")
         du = self.qp.solve(self.H[j], self.aK[j] @ dx + self.ah[j], self.lb[j], self.ub[j])
         self.dU[j] = du
-        return self.uref[j] + du
+        u = self.uref[j] + du
+        if self.rule is not None and not self.stop and self.rule.record(j, x, u):
+            self.stop, self.stopped_at = True, j
+        return u
 
 
 class OpenLoop:
     """u_j = U[j]: the first trial of Algorithm 2 (u^0) and the FF baseline."""
 
     updates = None
+    stop = False
 
     def __init__(self, U: np.ndarray):
         self.U = np.ascontiguousarray(U, dtype=float)
@@ -92,10 +260,15 @@ class OpenLoop:
         return self.U[j]
 
 
+# ---- the iteration -----------------------------------------------------------------------
+
 @dataclass(frozen=True)
 class HILOCSettings(Settings):
-    """The iteration's settings; the defaults are the paper's Algorithm 2 (the arm's tuned
-    defaults are the harness's [method] section)."""
+    """The iteration's settings; the defaults are the paper's Algorithm 2 (the tuned
+    defaults are the harness's [method] section). `alpha_policy` chooses a bundle: "paper"
+    (halving, the (19)-(20) sweep, alpha scaling the whole b(dx), no learning) or "trust"
+    (trust region, the Riccati sweep, alpha on the feedforward, learning); `sweep`,
+    `feedback` and `learning` left at "auto" follow it."""
 
     hessian: Hessian = choice(Hessian.DDP)
     h_floor: float = number(0.0, lo=0.0, hi=1.0)    # relative eigenvalue floor of the QP Hessian
@@ -110,6 +283,13 @@ class HILOCSettings(Settings):
     eps_u: float = number(1e-6, nonneg=True)     # on sum_k ||du_k||, in control units
     max_trials: int = number(50, positive=True, integer=True)   # the initial trial included
     reset_coupling: bool = flag(True)            # on a rejection, drop du^{i-1} from the sweep
+    alpha_policy: AlphaPolicy = choice(AlphaPolicy.PAPER)   # paper: halve; trust: rho-driven
+    sweep: SweepKind = choice(SweepKind.AUTO)    # paper (19)-(20) or riccati; auto: the policy's
+    feedback: Feedback = choice(Feedback.AUTO)   # what alpha scales in the QP (21)
+    mu0: float = number(0.0, nonneg=True)        # Levenberg-Marquardt: QP Hessian + mu I
+    stop_margin: float = number(0.0, nonneg=True)  # > 0: stop a trial above (1 + it) x reference
+    learning: Switch = choice(Switch.AUTO)       # re-identify the model after every trial
+    learn_prior: float = number(1.0, positive=True)  # prior std of the uncertain parameters, x nominal scale
 
     def check(self) -> None:
         if self.alpha0 > self.alpha_max:
@@ -124,10 +304,39 @@ class HILOCSettings(Settings):
         """The HIL-OC fields of a larger settings object (e.g. the [method] section)."""
         return cls(**{k: getattr(settings, k) for k in cls.field_names()})
 
+    @property
+    def sweep_kind(self) -> SweepKind:
+        if self.sweep != SweepKind.AUTO:
+            return self.sweep
+        return SweepKind.RICCATI if self.alpha_policy == AlphaPolicy.TRUST else SweepKind.PAPER
+
+    @property
+    def learns(self) -> bool:
+        if self.learning != Switch.AUTO:
+            return self.learning == Switch.ON
+        return self.alpha_policy == AlphaPolicy.TRUST
+
+    @property
+    def feedback_kind(self) -> Feedback:
+        if self.feedback != Feedback.AUTO:
+            return self.feedback
+        return Feedback.FULL if self.alpha_policy == AlphaPolicy.TRUST else Feedback.ALPHA
+
+
+@dataclass
+class HILOCOutcome(TrialOutcome):
+    """A trial's outcome with what the step policy saw."""
+
+    predicted: float = math.nan    # second-order predicted change for the update applied
+    ratio: float = math.nan        # measured / predicted change
+    mu: float = 0.0
+    stopped_at: int = -1           # the last step run of a trial stopped early, else -1
+
 
 class HILOC:
     """Algorithm 2 over trials. Use: while not done: policy = next_policy(); run a trial
-    with it on the plant; finish_trial(X, U) with the measured states and applied controls.
+    with it on the plant (ending it early if `policy.stop` turns True); finish_trial(X, U)
+    with the measured states and applied controls of the steps run.
     """
 
     name = "HIL-OC"
@@ -137,7 +346,7 @@ class HILOC:
         return self.X_ref
 
     def __init__(self, problem, model, U0: np.ndarray | None = None,
-                 settings: HILOCSettings | None = None):
+                 settings: HILOCSettings | None = None, learner=None):
         self.problem = problem
         self.model = model
         self.settings = settings or HILOCSettings()
@@ -147,18 +356,26 @@ class HILOC:
         if np.any(U0 < problem.lo) or np.any(U0 > problem.hi):
             raise ValueError("U0: expected a feasible control (inside the box)")
         self.U0 = U0
-        self.alpha = self.settings.alpha0
+        self.step_policy = make_policy(self.settings)
+        self.alpha, self.mu = self.step_policy.alpha, self.step_policy.mu
         self.X_ref: np.ndarray | None = None
         self.U_ref: np.ndarray | None = None
         self.cost_ref = math.inf
         self.dU_prev = np.zeros_like(U0)
-        self.lin: Linearization | None = None   # derivatives and P along the reference
+        self.lin: Linearization | RiccatiSweep | None = None   # derivatives along the reference
         self.sweep: SweepData | None = None
+        self.local: LocalModel | None = None
+        self._sweep_mu: float | None = None
         self.outcomes: list[TrialOutcome] = []
         self.done = False
         self.reason = ""
         self._policy = None
-        self._streak = 0
+        self._prepared = -1          # the trial whose sweep and step are ready
+        if learner is None and self.settings.learns:
+            from controller.learning import default_learner
+            learner = default_learner(problem, model, self.settings)
+        self.learner = learner     # given: used whatever `learning` says
+        self.model_reports: list[dict] = []    # per trial, with learning: controller.learning
 
     @property
     def trial(self) -> int:
@@ -171,54 +388,110 @@ class HILOC:
         if self.X_ref is None:
             self._policy = OpenLoop(self.U0)
             return self._policy
-        if self.lin is None:
-            self.lin = Linearization(self.problem, self.model, self.X_ref, self.U_ref,
-                                     self.settings.hessian, self.settings.h_floor)
-        if self.sweep is None:
-            self.sweep = self.lin.decoupled(self.dU_prev, self.settings.coupling)
-        self._policy = OnlineStep(self.problem, self.sweep, self.X_ref, self.U_ref, self.alpha)
+        self._prepare()
+        s = self.settings
+        # summed every N/20 steps, at most 128: under 1 % of the arm's steps pay the batched
+        # evaluation (~30 us, measured p99 of the step 12 -> 41 us when every 25)
+        every = max(1, min(128, self.problem.N // 20))
+        stop = (StopRule(self.problem, (1.0 + s.stop_margin) * self.cost_ref, every=every)
+                if s.stop_margin > 0 else None)
+        fb = 1.0 if s.feedback_kind == Feedback.FULL else None
+        self._policy = OnlineStep(self.problem, self.sweep, self.X_ref, self.U_ref, self.alpha, stop, fb)
         return self._policy
 
-    def finish_trial(self, X: np.ndarray, U: np.ndarray, cost: float | None = None) -> TrialOutcome:
-        """Record the trial just run: measured states X (N+1, n), applied controls U (N, m)."""
+    def _prepare(self):
+        """The sweep and the step of the next trial, once per trial (a replayed trial, on
+        resume, gets exactly what its policy had)."""
+        if self._prepared == self.trial:
+            return
+        s = self.settings
+        riccati = s.sweep_kind == SweepKind.RICCATI
+        if self.lin is None:
+            self.lin = (RiccatiSweep(self.problem, self.model, self.X_ref, self.U_ref, s.h_floor) if riccati
+                        else Linearization(self.problem, self.model, self.X_ref, self.U_ref,
+                                           s.hessian, s.h_floor))
+        if self.sweep is None or self._sweep_mu != self.mu:
+            if riccati:
+                self.sweep, self.local = self.lin.sweep(self.mu)
+            else:
+                sw = self.lin.decoupled(self.dU_prev, s.coupling)
+                self.local = paper_local_model(self.lin, sw)
+                if self.mu > 0:
+                    sw = SweepData(regularised(self.local.quu, self.lin.d.luu, self.mu, s.h_floor),
+                                   sw.K, sw.h, sw.P, sw.p)
+                self.sweep = sw
+            self._sweep_mu = self.mu
+        if riccati and hasattr(self.step_policy, "cap"):
+            self.alpha = self.step_policy.cap(tuple(self.lin.expected), self.cost_ref)
+        self._prepared = self.trial
+
+    def _check_measured(self, X, U):
+        X, U = np.asarray(X, float), np.asarray(U, float)
+        N, n, m = self.problem.N, self.problem.n, self.problem.m
+        if (self.X_ref is not None and U.ndim == 2 and U.shape[1] == m and 1 <= len(U) < N
+                and X.shape == (len(U) + 1, n)):
+            if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U))):
+                raise ValueError("measured trial: expected finite values, got NaN or infinity")
+            return X, U, True
         X, U = self.problem.check_trajectory(X, U, "measured trial")
-        cost = self.problem.cost(X, U) if cost is None else float(cost)
+        return X, U, False
+
+    def finish_trial(self, X: np.ndarray, U: np.ndarray, cost: float | None = None) -> TrialOutcome:
+        """Record the trial just run: measured states X (k+1, n) and applied controls U (k, m),
+        k = N, or fewer steps when the policy asked to stop."""
+        X, U, partial = self._check_measured(X, U)
+        prob = self.problem
+        if cost is None:
+            cost = (float(prob.stage_cost(X[:-1], U).sum()) if partial else prob.cost(X, U))
+        cost = float(cost)
         s = self.settings
         if self.X_ref is None:
-            out = TrialOutcome(0, cost, 0.0, True, 0.0, 0.0)
+            out = HILOCOutcome(0, cost, 0.0, True, 0.0, 0.0, mu=self.mu)
             self._accept(X, U, cost, np.zeros_like(U))
             self.outcomes.append(out)
+            self._learn(X, U)
             self._check_budget()
             return out
-        dU = U - self.U_ref
+        self._prepare()
+        k = len(U)
+        dU = U - self.U_ref[:k]
         du_sum = float(np.linalg.norm(dU, axis=1).sum())
-        change = cost - self.cost_ref
-        accepted = change < 0
-        out = TrialOutcome(self.trial, cost, self.alpha, accepted, du_sum, change)
+        slope, predicted = self.local.predict(X - self.X_ref[:k + 1], dU)
+        report = Report(cost, self.cost_ref, predicted, slope, stopped=partial)
+        decision = self.step_policy.decide(report)
+        out = HILOCOutcome(self.trial, cost, self.alpha, decision.accepted, du_sum, report.change,
+                           predicted=predicted, ratio=report.ratio, mu=self.mu,
+                           stopped_at=k - 1 if partial else -1)
         self.outcomes.append(out)
-        if accepted:
-            converged = abs(change) <= s.eps_I * abs(self.cost_ref) and du_sum <= s.eps_u
-            first = not any(o.accepted for o in self.outcomes[1:-1])
+        self.alpha, self.mu = decision.alpha, decision.mu
+        if decision.accepted:
+            converged = abs(report.change) <= s.eps_I * abs(self.cost_ref) and du_sum <= s.eps_u
             self._accept(X, U, cost, dU)
-            self._streak += 1
-            if first and s.alpha_next > 0:
-                self.alpha = min(s.alpha_max, s.alpha_next)
-                self._streak = 0
-            elif self._streak >= s.alpha_patience:
-                self.alpha = min(s.alpha_max, self.alpha * s.alpha_grow)
-                self._streak = 0
             if converged:
                 self._finish("converged")
         else:
-            self.alpha *= 0.5
-            self._streak = 0
-            if s.reset_coupling and np.any(self.dU_prev):
+            if decision.drop_coupling and np.any(self.dU_prev):
                 self.dU_prev = np.zeros_like(self.dU_prev)
-                self.sweep = None
-            if self.alpha < s.alpha_min:
-                self._finish("alpha below its floor: no further decrease with this model")
+                if s.sweep_kind == SweepKind.PAPER:
+                    self.sweep = None
+            if decision.finish:
+                self._finish(decision.finish)
+        self._learn(X, U)
         self._check_budget()
         return out
+
+    def _learn(self, X, U):
+        if self.learner is None:
+            return
+        self.learner.update(X, U)
+        self.model_reports.append(self.learner.report())
+        if self.done:
+            return
+        self.model = self.learner.model
+        if self.learner.problem is not None and self.learner.problem is not self.problem:
+            self.problem = self.learner.problem
+            self.cost_ref = self.problem.cost(self.X_ref, self.U_ref)   # same data, the new cost
+        self.lin = self.sweep = None
 
     def _accept(self, X, U, cost, dU):
         self.X_ref, self.U_ref, self.cost_ref, self.dU_prev = X.copy(), U.copy(), cost, dU

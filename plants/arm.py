@@ -254,5 +254,58 @@ class ArmModel:
         return x, A, B
 
 
+    # ---- linear in the parameters (identification) ------------------------------------
+    def base_parameters(self) -> np.ndarray:
+        """The model's dynamics as BASE_NAMES values: u = regressor(x, qdd) @ this."""
+        L = self.L
+        return np.concatenate([self.d_diag, [self.g[0] / L[0], self.g[2] / L[1],
+                                             self.h[0] / L[0], self.h[2] / L[1]],
+                               self.visc, self.tau_c, self.k, self.k * self.q_rest])
+
+    def regressor(self, x: np.ndarray, qdd: np.ndarray, v_c: float | None = None) -> np.ndarray:
+        """Y (..., 3, 19) with u = Y @ base_parameters() the motor torques that give the joint
+        accelerations qdd at state x (the inverse dynamics, linear in the base parameters;
+        only the link lengths and v_c enter Y)."""
+        x = np.asarray(x, float)
+        q, qd = x[..., :3], x[..., 3:]
+        qdd = np.asarray(qdd, float)
+        v_c = self.v_c if v_c is None else v_c
+        th = np.cumsum(qdd, axis=-1)          # absolute angle accelerations
+        om2 = np.cumsum(qd, axis=-1) ** 2     # squared absolute rates
+        L = self.L
+        W = np.zeros(x.shape[:-1] + (3, 7))   # D theta_dd + c, by inertial column
+        for i in range(3):
+            W[..., i, i] = th[..., i]
+        phis = (q[..., 1], q[..., 1] + q[..., 2], q[..., 2])
+        # pair p couples bodies (i, j) through g_p = L_i sx_j and h_p = L_i sy_j
+        cols = ((3, 5, L[0]), (4, 6, L[0]), (4, 6, L[1]))
+        for (i, j), phi, (cg, ch, li) in zip(_PAIRS, phis, cols):
+            c, s = np.cos(phi), np.sin(phi)
+            W[..., i, cg] += li * (c * th[..., j] - s * om2[..., j])
+            W[..., i, ch] += li * (-s * th[..., j] - c * om2[..., j])
+            W[..., j, cg] += li * (c * th[..., i] + s * om2[..., i])
+            W[..., j, ch] += li * (-s * th[..., i] + c * om2[..., i])
+        Y = np.zeros(x.shape[:-1] + (3, 19))
+        Y[..., :7] = np.flip(np.cumsum(np.flip(W, -2), -2), -2)   # S' w: joint r sums bodies >= r
+        for r in range(3):
+            Y[..., r, 7 + r] = qd[..., r]
+            Y[..., r, 10 + r] = np.tanh(qd[..., r] / v_c)
+            Y[..., r, 13 + r] = q[..., r]
+            Y[..., r, 16 + r] = -1.0
+        return Y
+
+    def inverse_dynamics(self, x: np.ndarray, qdd: np.ndarray) -> np.ndarray:
+        """The motor torques u (..., 3) with f(x, u)[3:] = qdd."""
+        return self.regressor(x, qdd) @ self.base_parameters()
+
+
+# The base parameters of the rigid-body dynamics plus friction and cables (u = Y @ base):
+# D_jj the kinetic-energy matrix's diagonal in absolute angles (rotor inertia included),
+# sx2 = s2x + l2 (m3 + m_ee) and sx3, sy2, sy3 the first moments that couple the bodies,
+# visc_j = b_j + d_j, tau_c_j, k_j and kq_j = k_j q_rest_j.
+BASE_NAMES = ("D11", "D22", "D33", "sx2", "sx3", "sy2", "sy3", "visc1", "visc2", "visc3",
+              "tau_c1", "tau_c2", "tau_c3", "k1", "k2", "k3", "kq1", "kq2", "kq3")
+
+
 NOMINAL_MODEL = ArmModel(NOMINAL)
 TRUE_MODEL = ArmModel(TRUE)
