@@ -26,6 +26,7 @@ The per-node hot path on these buses is `can_bridge.ports`.
 """
 from __future__ import annotations
 
+import logging
 import queue
 import socket
 import time
@@ -64,6 +65,10 @@ class BusSpec:
         return self.interface == "virtual"
 
 
+# python-can's VirtualBus also takes rx_queue_size and protocol: a bounded queue would block
+# our sender (VirtualBus.send puts without a timeout), and protocol is an enum, not a word
+VIRTUAL_OPTIONS = ("receive_own_messages", "preserve_timestamps")
+
 _SPEC_HELP = ("expected virtual[:CHANNEL], socketcan:IFACE, INTERFACE:CHANNEL or config[:CONTEXT], "
               "optionally followed by ,key=value")
 
@@ -99,6 +104,12 @@ def parse_spec(spec: str) -> BusSpec:
     interface = interface.strip().lower()
     channel = channel.strip()
     if interface == "virtual":
+        for key, val in kwargs.items():
+            if key not in VIRTUAL_OPTIONS:
+                raise UserError(f"bus spec {spec!r}: unknown virtual bus option {key!r}; "
+                                f"accepted: {', '.join(VIRTUAL_OPTIONS)}")
+            if not isinstance(val, bool):
+                raise UserError(f"bus spec {spec!r}: {key} expects true or false, got {val!r}")
         return BusSpec("virtual", channel or DEFAULT_VIRTUAL_CHANNEL, kwargs, text)
     if interface == "config":
         return BusSpec("config", channel or None, kwargs, text)
@@ -127,26 +138,60 @@ def open_bus(spec: str | BusSpec, filters: Optional[Iterable[int]] = None,
     (None: everything). `rcvbuf` raises the SocketCAN receive buffer (bytes)."""
     bs = parse_spec(spec) if isinstance(spec, str) else spec
     can_filters = exact_filters(filters) if filters is not None else None
-    try:
-        if bs.is_virtual:
-            bus: can.BusABC = VirtualBus(channel=bs.channel, can_filters=can_filters, **bs.kwargs)
-        elif bs.interface == "config":
-            cfg = can.util.load_config(context=bs.channel)
-            if cfg.get("interface") == "udp_multicast":
-                raise UserError(f"bus spec {bs.text!r}: python-can configuration selects "
-                                "udp_multicast, which sends beyond loopback; refused")
-            bus = can.Bus(config_context=bs.channel, can_filters=can_filters, **bs.kwargs)
-        else:
-            bus = can.Bus(interface=bs.interface, channel=bs.channel, can_filters=can_filters,
-                          **bs.kwargs)
-    except UserError:
-        raise
-    except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
-        detail = getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
-        raise UserError(f"bus {bs.text!r}: cannot open ({detail.strip()})") from None
+    with _CanWarnings() as captured:
+        try:
+            bus = _construct(bs, can_filters)
+        except UserError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - interfaces raise anything (kvaser: NameError)
+            detail = getattr(exc, "strerror", None) or str(exc).strip()
+            if not isinstance(exc, (can.CanError, OSError, ValueError, ImportError, TypeError)):
+                detail = f"{type(exc).__name__}: {detail}" if detail else type(exc).__name__
+            parts = [m for m in captured.messages if m not in detail] + [detail or type(exc).__name__]
+            raise UserError(f"bus {bs.text!r}: cannot open ({'; '.join(parts)})") from None
     if rcvbuf and isinstance(getattr(bus, "socket", None), socket.socket):
         _raise_rcvbuf(bus.socket, rcvbuf)
     return bus
+
+
+def _construct(bs: BusSpec, can_filters) -> can.BusABC:
+    if bs.is_virtual:
+        return VirtualBus(channel=bs.channel, can_filters=can_filters, **bs.kwargs)
+    if bs.interface == "config":
+        cfg = can.util.load_config(context=bs.channel)
+        if cfg.get("interface") == "udp_multicast":
+            raise UserError(f"bus spec {bs.text!r}: python-can configuration selects "
+                            "udp_multicast, which sends beyond loopback; refused")
+        return can.Bus(config_context=bs.channel, can_filters=can_filters, **bs.kwargs)
+    return can.Bus(interface=bs.interface, channel=bs.channel, can_filters=can_filters, **bs.kwargs)
+
+
+class _CanWarnings(logging.Handler):
+    """python-can's warnings while a bus opens ("Kvaser canlib is unavailable."): part of
+    the one-line error if it does not open, passed on as usual if it does."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.records: list[logging.LogRecord] = []
+        self.logger = logging.getLogger("can")
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.records.append(record)
+
+    @property
+    def messages(self) -> list[str]:
+        return [r.getMessage().strip().rstrip(".") for r in self.records]
+
+    def __enter__(self) -> "_CanWarnings":
+        self.logger.addHandler(self)
+        return self
+
+    def __exit__(self, exc_type, *_) -> None:
+        self.logger.removeHandler(self)
+        if exc_type is None:
+            for r in self.records:
+                if self.logger.isEnabledFor(r.levelno):
+                    self.logger.handle(r)
 
 
 def _raise_rcvbuf(sock: socket.socket, size: int) -> None:
@@ -293,5 +338,5 @@ class VirtualBus(_PyCanVirtualBus):
         if item is None or type(item) is tuple:
             return item
         if item.is_extended_id or item.is_remote_frame or item.is_error_frame:
-            return (ERROR_FRAME, bytes(item.data), item.timestamp)
+            return (ERROR_FRAME, item, item.timestamp)
         return (item.arbitration_id, bytes(item.data), item.timestamp)

@@ -10,6 +10,7 @@ depend on the console script being installed.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 from typing import Optional
@@ -65,7 +66,11 @@ def register(subparsers) -> None:
     p.add_argument("--x0", metavar="Q1,Q2,Q3,QD1,QD2,QD3", help="start state (default: Q0 at rest)")
     p.add_argument("--truth", action="store_true", help="stream bench truth frames from the start")
     p.add_argument("--sync-timeout", type=float, default=1.0, metavar="S",
-                   help="SYNC watchdog of enabled drives [s] (default 1.0)")
+                   help="SYNC watchdog of enabled drives when the master sets no communication "
+                        "cycle, as in lockstep [s] (default 1.0)")
+    p.add_argument("--sync-loss-cycles", type=int, default=8, metavar="N",
+                   help="SYNC lost after N communication cycles 0x1006 (as the master configures "
+                        "it; default 8: 8 ms at 1 kHz)")
     p.add_argument("--rpdo-timeout", type=int, default=10, metavar="N",
                    help="consecutive SYNCs without a setpoint before a drive faults (default 10)")
     p.add_argument("--null-plant", action="store_true", help=argparse.SUPPRESS)  # benchmarks
@@ -84,7 +89,8 @@ def _spec(args):
     return PlantProcess(bus=args.bus, period=args.period, plant=plant_settings(args),
                         setpoint_timing=SetpointTiming(args.setpoint_timing),
                         x0=None if x0 is None else tuple(x0), truth_stream=args.truth,
-                        sync_timeout=args.sync_timeout, rpdo_timeout=args.rpdo_timeout,
+                        sync_timeout=args.sync_timeout, sync_loss_cycles=args.sync_loss_cycles,
+                        rpdo_timeout=args.rpdo_timeout,
                         null_plant=args.null_plant, sched=Scheduling(args.sched))
 
 
@@ -92,6 +98,9 @@ def cmd_plant(args) -> int:
     from can_bridge.ports import set_scheduling
 
     spec = _spec(args)
+    parent = os.environ.get("HIL_PARENT_PID")
+    if args.spec_json and parent and os.getppid() != int(parent):
+        return 0    # started for a parent that is already gone: no orphan
     set_scheduling(spec.sched)
     node = spec.node()
 

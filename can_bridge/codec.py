@@ -47,6 +47,7 @@ from plants.params import TORQUE_LIMIT
 DRIVE_NODES = (1, 2, 3)
 ENCODER_NODES = (0x11, 0x12, 0x13)
 BENCH_NODE = 0x20
+MASTER_NODE = 0x7F   # the controller's own node id: it produces a heartbeat the drives consume
 N_JOINTS = 3
 
 NMT_ID = 0x000
@@ -66,9 +67,10 @@ ENCODER_IDS = tuple(TPDO1_BASE + n for n in ENCODER_NODES)        # 0x191..0x193
 TRUTH_IDS = (TPDO1_BASE + BENCH_NODE, TPDO2_BASE + BENCH_NODE,     # 0x1A0, 0x2A0, 0x3A0
              TPDO3_BASE + BENCH_NODE)
 ALL_NODES = DRIVE_NODES + ENCODER_NODES + (BENCH_NODE,)
-SDO_NODES = DRIVE_NODES + (BENCH_NODE,)  # encoders have no SDO server on the bus
+SDO_NODES = DRIVE_NODES + ENCODER_NODES + (BENCH_NODE,)  # every node has an SDO server
 EMCY_IDS = tuple(EMCY_BASE + n for n in ALL_NODES)
 HEARTBEAT_IDS = tuple(HEARTBEAT_BASE + n for n in ALL_NODES)
+MASTER_HEARTBEAT_ID = HEARTBEAT_BASE + MASTER_NODE
 
 # NMT commands (CiA 301)
 NMT_START = 0x01
@@ -115,6 +117,7 @@ FRAME_LENGTHS: dict[int, int] = {NMT_ID: 2, SYNC_ID: 1}
 for _n in ALL_NODES:
     FRAME_LENGTHS[EMCY_BASE + _n] = 8
     FRAME_LENGTHS[HEARTBEAT_BASE + _n] = 1
+FRAME_LENGTHS[MASTER_HEARTBEAT_ID] = 1
 for _i in DRIVE_TPDO_IDS + DRIVE_RPDO_IDS + ENCODER_IDS:
     FRAME_LENGTHS[_i] = 4
 for _i in TRUTH_IDS:
@@ -300,6 +303,7 @@ def decode_truth(data: bytes) -> tuple[float, float]:
 # ---------------------------------------------------------------------------- EMCY, heartbeat
 EMCY_RPDO_TIMEOUT = 0x8250
 EMCY_SYNC_TIMEOUT = 0x8100
+EMCY_HEARTBEAT = 0x8130      # life guard / heartbeat consumer error
 EMCY_INJECTED = 0x5000
 EMCY_RESET = 0x0000
 
@@ -354,6 +358,8 @@ def frame_name(arbitration_id: int) -> str:
     base, node = arbitration_id & 0x780, arbitration_id & 0x7F
     names = {EMCY_BASE: "EMCY", SDO_TX_BASE: "SDO_TX", SDO_RX_BASE: "SDO_RX",
              HEARTBEAT_BASE: "HB"}
+    if arbitration_id == MASTER_HEARTBEAT_ID:
+        return "HB[master]"
     if base in names and node:
         return f"{names[base]}[0x{node:02X}]"
     return f"0x{arbitration_id:03X}"

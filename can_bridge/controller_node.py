@@ -65,6 +65,7 @@ Ground truth is not this class's business: `plant_node.TruthRecorder` (in-proces
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import struct
@@ -73,7 +74,7 @@ from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
-from can_bridge import cia402_master, codec, od
+from can_bridge import cia402_master, codec, conformance, od
 from can_bridge.bus import FrameHook
 from can_bridge.cia402 import CW_DISABLE_VOLTAGE, CW_SHUTDOWN, MODE_CST, State, state_from_statusword
 from can_bridge.cia402_master import DriveError
@@ -108,13 +109,24 @@ class ControllerNode(CanNode):
                  estimator: str | EstimatorName = EstimatorName.ALPHA_BETA,
                  bandwidth: float = 50.0, position: str = "measured",
                  encoder_offsets: Optional[Sequence[float]] = None,
-                 measure_timeout: float = 1.0, sdo_timeout: float = 0.5,
+                 measure_timeout: float = 0.1, sdo_timeout: float = 0.5,
                  max_bad_readings: int = 0, max_missed: int = 20, spin: float = 2e-4,
+                 heartbeat_ms: int = 10, heartbeat_timeout_ms: int = 100,
+                 torque_tolerance: int = 1,
                  on_frame: Optional[FrameHook] = None) -> None:
         self.timing = _enum(Timing, timing, "timing")
         self.sensing = _enum(Sensing, sensing, "sensing")
-        if not (period > 0 and math.isfinite(period)):
-            raise UserError(f"period {period!r}: expected a positive number of seconds")
+        for name, v in (("period", period), ("measure_timeout", measure_timeout),
+                        ("sdo_timeout", sdo_timeout)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+                raise UserError(f"{name} {v!r}: expected a positive finite number of seconds")
+        for name, v, lo in (("heartbeat_ms", heartbeat_ms, 1), ("heartbeat_timeout_ms", heartbeat_timeout_ms, 1),
+                            ("torque_tolerance", torque_tolerance, 0)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise UserError(f"{name} {v!r}: expected an integer >= {lo}")
+        if heartbeat_timeout_ms <= heartbeat_ms or heartbeat_timeout_ms > 0xFFFF:
+            raise UserError(f"heartbeat_timeout_ms {heartbeat_timeout_ms!r}: expected more than "
+                            f"heartbeat_ms = {heartbeat_ms} and at most 65535")
         try:
             make_estimator(estimator, period, bandwidth, position)
         except ValueError as exc:
@@ -129,6 +141,10 @@ class ControllerNode(CanNode):
         self.max_bad_readings = int(max_bad_readings)
         self.max_missed = int(max_missed)
         self.spin = float(spin)
+        self.heartbeat_ms = heartbeat_ms
+        self.heartbeat_timeout_ms = heartbeat_timeout_ms
+        self.torque_tolerance = torque_tolerance
+        self._heartbeat = None      # the master heartbeat's cyclic send task
         self.has_bench = False
         self.connected = False
         self.enabled = False
@@ -137,8 +153,9 @@ class ControllerNode(CanNode):
         self._booted: set[int] = set()   # nodes that sent a boot-up message since connect()
         hot = codec.ENCODER_IDS + codec.DRIVE_TPDO_IDS + codec.TRUTH_IDS
         svc = (tuple(codec.SDO_TX_BASE + n for n in codec.SDO_NODES) + codec.EMCY_IDS
-               + codec.HEARTBEAT_IDS)
-        super().__init__(bus, hot, svc, on_frame, rcvbuf=1 << 20)
+               + codec.HEARTBEAT_IDS + (codec.MASTER_HEARTBEAT_ID,))   # own heartbeat: to log it
+        super().__init__(bus, hot, svc, on_frame, rcvbuf=1 << 20,
+                         own_ids=(codec.MASTER_HEARTBEAT_ID,))
 
     # ------------------------------------------------------------------ service path
     def _setup_canopen(self) -> None:
@@ -234,6 +251,10 @@ class ControllerNode(CanNode):
                     self.has_bench = False
         finally:
             sdo_log.setLevel(level)
+        for n in codec.DRIVE_NODES + ((codec.BENCH_NODE,) if self.has_bench else ()):
+            self._refuse_twins(n)
+        # identity and PDO mapping (0x1018, 0x1400-0x1A00): a mis-configured drive stops here
+        self.identity = conformance.check_drives(self.sdo_read, codec.DRIVE_NODES)
         for j, n in enumerate(codec.ENCODER_NODES):
             nmt = self.nodes[n].nmt
             while nmt.timestamp is None:
@@ -263,7 +284,57 @@ class ControllerNode(CanNode):
                 self._truth_on = True      # turned off again by close()
         elif self.sensing == Sensing.IDEAL:
             raise DriveError("sensing='ideal' needs the bench node (simulator only)")
+        self._start_heartbeat()
         self.connected = True
+
+    def _refuse_twins(self, node: int) -> None:
+        """Two devices answering one node id would both act on our commands: refuse."""
+        answers = []
+        cob = codec.SDO_TX_BASE + node
+
+        def count(can_id, data, ts):
+            answers.append(bytes(data))
+
+        self.network.subscribe(cob, count)
+        try:
+            self.sdo_read(node, od.DEVICE_TYPE, fmt="<I")
+            time.sleep(0.02)   # a twin answers the same request within microseconds
+        finally:
+            self.network.unsubscribe(cob, count)
+        if len(answers) > 1:
+            raise DriveError(f"node 0x{node:02X}: {len(answers)} devices answer its SDO requests "
+                             f"on {self.spec.text}: node id {node} is used twice (another plant "
+                             "or master on the bus?)")
+
+    def _start_heartbeat(self) -> None:
+        """The master's heartbeat (0x77F), which the drives consume (0x1016): kernel-timed on
+        SocketCAN (broadcast manager), a python-can thread on other interfaces."""
+        if self._heartbeat is not None:
+            return
+        import can
+        msg = can.Message(arbitration_id=codec.MASTER_HEARTBEAT_ID, is_extended_id=False,
+                          data=codec.encode_heartbeat(codec.NMT_OPERATIONAL))
+        self._heartbeat = self._svc_bus.send_periodic(msg, self.heartbeat_ms * 1e-3)
+
+    def _configure_watchdogs(self, timing: Timing) -> None:
+        """Before every trial: the communication cycle (SYNC monitoring; 0 in lockstep, where
+        SYNC is not periodic) and the master heartbeat the drives consume, read back; and the
+        objects the torques depend on, verified."""
+        cycle = int(round(self.period * 1e6)) if timing == Timing.REALTIME else 0
+        consumer = codec.MASTER_NODE << 16 | self.heartbeat_timeout_ms
+        for n in codec.DRIVE_NODES:
+            self.sdo_write(n, od.COMMUNICATION_CYCLE, struct.pack("<I", cycle))
+            self.sdo_write(n, od.CONSUMER_HEARTBEAT, struct.pack("<I", consumer), sub=1)
+            for index, sub, want, what in ((od.COMMUNICATION_CYCLE, 0, cycle, "communication cycle 0x1006"),
+                                           (od.CONSUMER_HEARTBEAT, 1, consumer, "consumer heartbeat 0x1016:1"),
+                                           (od.MAX_TORQUE, 0, codec.TORQUE_LIMIT_PERMILLE, "max torque 0x6072"),
+                                           (od.MOTOR_RATED_TORQUE, 0, codec.RATED_TORQUE_MNM,
+                                            "motor rated torque 0x6076")):
+                fmt = "<H" if index == od.MAX_TORQUE else "<I"
+                got = self.sdo_read(n, index, sub, fmt=fmt)
+                if got != want:
+                    raise DriveError(f"drive {n}: {what} reads {got}, expected {want}: the drive "
+                                     "does not keep what the controller configured")
 
     def configure_bench(self, *, truth_stream: Optional[bool] = None,
                         setpoint_timing: Optional[str] = None) -> None:
@@ -298,7 +369,7 @@ class ControllerNode(CanNode):
     def drive_states(self) -> list[State]:
         return [state_from_statusword(self.sdo_read(n, od.STATUSWORD)) for n in codec.DRIVE_NODES]
 
-    def enable(self, timeout: float = 1.0) -> None:
+    def enable(self, timeout: float = 1.0, timing: Optional[Timing] = None) -> None:
         """CiA 402 start-up of every drive (cia402_master.enable), after checking that no
         node rebooted since connect() and that every drive is still in mode 10."""
         if not self.connected:
@@ -309,6 +380,7 @@ class ControllerNode(CanNode):
                              "connect(): connect() again")
         for n in codec.DRIVE_NODES:
             cia402_master.check_mode(self.sdo_read, n, ": connect() again")
+        self._configure_watchdogs(timing or self.timing)
         cia402_master.enable(self.sdo_read, self.sdo_write, codec.DRIVE_NODES, timeout)
         self.enabled = True
 
@@ -354,14 +426,18 @@ class ControllerNode(CanNode):
 
         self.port.drain()
         emcy0 = len(self.emcy)
+        gc_was_on = gc.isenabled()
+        gc.disable()   # a collection pauses for ms: not inside the 1 kHz loop
+        self._base = (self.port.tx, self.port.rx)   # the record's totals count this run only
         try:
             if enable:
-                self.enable()
+                self.enable(timing=timing)
             run_loop(self, policy, n_steps, timing, rec, est, unwrap, cnt)
         except Abort as exc:
-            rec.aborted, rec.abort_reason = True, str(exc)
-            rec.errors.append(str(exc))
-            rec.errors.extend(self.disable(safe=True))
+            rec.errors.extend(self.disable(safe=True))   # first the drives, then the story
+            why = str(exc) + (self.last_emcy(exc.node) if exc.node is not None else "")
+            rec.aborted, rec.abort_reason = True, why
+            rec.errors.insert(0, why)
         except BaseException as exc:    # Ctrl-C, bus errors, bugs: safe state, then raise
             rec.aborted, rec.abort_reason, rec.exception = True, f"{type(exc).__name__}: {exc}", exc
             rec.errors.extend(self.disable(safe=True))
@@ -369,14 +445,18 @@ class ControllerNode(CanNode):
             raise
         else:
             rec.errors.extend(self.disable(safe=False))
+        finally:
+            if gc_was_on:
+                gc.enable()
         self._finish(rec, cnt, emcy0)
         return rec
 
     def _finish(self, rec: RunRecord, cnt: dict, emcy0: int) -> None:
-        rec.frames_tx = {"sync": cnt["tx_sync"], "rpdo": cnt["tx_rpdo"], "total": self.port.tx}
+        rec.frames_tx = {"sync": cnt["tx_sync"], "rpdo": cnt["tx_rpdo"],
+                         "total": self.port.tx - self._base[0]}
         rec.frames_rx = {k[3:] if k.startswith("rx_") else k: v for k, v in cnt.items()
                          if not k.startswith("tx_")}
-        rec.frames_rx["total"] = self.port.rx
+        rec.frames_rx["total"] = self.port.rx - self._base[1]
         rec.emcy = list(self.emcy[emcy0:])
         for node, code, reg, _t in rec.emcy:
             rec.errors.append(f"EMCY node 0x{node:02X}: code 0x{code:04X}, register 0x{reg:02X}")
@@ -401,4 +481,6 @@ class ControllerNode(CanNode):
                 self.sdo_write(codec.BENCH_NODE, od.BENCH_TRUTH_STREAM, b"\x00")
             except Exception:
                 pass
+        if self._heartbeat is not None:
+            self._heartbeat.stop()
         self._close_buses()

@@ -20,7 +20,9 @@ from can_bridge.ports import make_port
 
 
 class FrameTap(can.Listener):
-    """Forwards frames received on the service path to the node's current hook."""
+    """Forwards frames received on the service path to the node's current hook. A frame of
+    the node's own (`own_ids`: sent by the kernel's broadcast manager, seen through the
+    bus's loopback) is reported as "tx"."""
 
     def __init__(self, node: "CanNode") -> None:
         self.node = node
@@ -28,7 +30,7 @@ class FrameTap(can.Listener):
     def on_message_received(self, msg: can.Message) -> None:
         hook = self.node.on_frame
         if hook is not None:
-            hook(msg, "rx")
+            hook(msg, "tx" if msg.arbitration_id in self.node.own_ids else "rx")
 
 
 def tap_sends(bus: can.BusABC, node: "CanNode") -> None:
@@ -51,11 +53,13 @@ class CanNode:
     (create their canopen nodes on `self.network`, then connect it)."""
 
     def __init__(self, spec: str | canbus.BusSpec, hot_ids: Iterable[int], svc_ids: Iterable[int],
-                 on_frame: Optional[FrameHook] = None, rcvbuf: Optional[int] = None) -> None:
+                 on_frame: Optional[FrameHook] = None, rcvbuf: Optional[int] = None,
+                 own_ids: Iterable[int] = ()) -> None:
         import canopen
 
         self.spec = canbus.parse_spec(spec) if isinstance(spec, str) else spec
         self._on_frame = on_frame
+        self.own_ids = frozenset(own_ids)
         self._closed = True
         self._hot_bus = canbus.open_bus(self.spec, hot_ids, rcvbuf=rcvbuf)
         try:

@@ -29,13 +29,25 @@ per SYNC; idle wall-clock time between runs is not simulated):
      Operational.
 
 Controlwords (RPDO1 or SDO 0x6040) act on reception; leaving Operation enabled zeroes the
-torque of the period in progress. No SYNC for `sync_timeout` seconds while a drive is in
-Operation enabled (after its first SYNC) -> Fault + EMCY 0x8100 (resolution ~50 ms).
+torque of the period in progress. Watchdogs of a drive in Operation enabled, as its master
+configures them (the controller writes both before every trial):
+  - SYNC: no SYNC for `sync_loss_cycles` communication cycles (0x1006, us) after the first
+    SYNC since enabling -> Fault + EMCY 0x8100; with 0x1006 = 0 (SYNC not periodic, as in
+    lockstep) after `sync_timeout` seconds instead;
+  - heartbeat consumer (0x1016:1 = master node id << 16 | ms): once the master's heartbeat
+    has been heard, no heartbeat for that long -> Fault + EMCY 0x8130.
+The hot loop wakes for the earliest watchdog deadline, so a reaction takes the configured
+time plus the host's scheduling delay.
+
+SYNC: with a counter (DLC 1, what the controller sends) or without (DLC 0, CiA 301's
+plain SYNC): then the plant counts on from the last counter it heard, 1..240 (0x1019), and
+the encoders report that count.
 
 Service path (canopen, on a second bus endpoint of the same bus, filtered to NMT and the
-SDO requests; its own notifier thread): NMT start/stop/pre-operational/reset node for
-every node; SDO servers for the drives (0x6040, 0x6041, 0x6060 = 10 only, 0x6061,
-0x6071, 0x6072, 0x6076, 0x6077, 0x603F, 0x1001, 0x1017) and the bench node:
+SDO requests; its own notifier thread): NMT start/stop/pre-operational/reset node/reset
+communication for every node; an SDO server on every node (`plant_services`; the objects:
+`od.DRIVE`, `od.ENCODER`, `od.BENCH`, the EDS files beside it), none in NMT Stopped. The
+bench node's services:
 
     0x2000 u8     write 1: reset the FMU to x0 (re-applies parameter overrides); the SDO
                   response is sent after the reset, so it is the acknowledgement. The real
@@ -67,6 +79,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from typing import Any, Callable, NamedTuple, Optional, Protocol, Sequence
 
 import numpy as np
@@ -77,13 +90,13 @@ from can_bridge import od as objects   # "od" is the name canopen gives its call
 from can_bridge.cia402 import Drive402, State
 from can_bridge.encoders import Encoders
 from can_bridge.node import CanNode
-from can_bridge.plant_services import PlantServices
+from can_bridge.plant_services import PdoChannel, PlantServices
 from can_bridge.settings import SetpointTiming
 from plants.errors import UserError
 
 log = logging.getLogger(__name__)
 
-_POLL = 0.05   # s: hot-loop receive timeout (watchdog resolution)
+_POLL = 0.05   # s: longest hot-loop receive timeout (stop() latency)
 
 
 class PlantLike(Protocol):
@@ -109,7 +122,8 @@ class _DriveIO:
     """Per-drive latch state around the CiA 402 machine."""
 
     __slots__ = ("sm", "latched", "pending", "fresh", "armed", "consecutive_missed",
-                 "missed", "rpdo_rx", "applied", "max_torque", "target_via_sdo")
+                 "missed", "rpdo_rx", "applied", "max_torque", "cycle_us", "hb_node", "hb_ms",
+                 "rpdo", "tpdo", "history")
 
     def __init__(self, max_torque: int) -> None:
         self.sm = Drive402()
@@ -117,6 +131,17 @@ class _DriveIO:
         self.clear()
         self.missed = 0
         self.rpdo_rx = 0
+        self.boot_communication()
+
+    def boot_communication(self) -> None:
+        """The communication objects as after power-on: no watchdog configured, the
+        predefined PDOs, an empty error history."""
+        self.cycle_us = 0     # 0x1006
+        self.hb_node = 0      # 0x1016:1
+        self.hb_ms = 0
+        self.rpdo = PdoChannel(codec.RPDO1_BASE, objects.RPDO1_LAYOUT)
+        self.tpdo = PdoChannel(codec.TPDO1_BASE, objects.TPDO1_LAYOUT, objects.PDO_NO_RTR)
+        self.history: list[int] = []   # 0x1003, newest first
 
     def clear(self) -> None:
         self.latched = 0
@@ -134,7 +159,7 @@ class PlantNode(PlantServices, CanNode):
                  fmu: Optional[str] = None, params: Optional[dict] = None,
                  x0: Optional[Sequence[float]] = None, period: float = 1e-3,
                  setpoint_timing: str | SetpointTiming = SetpointTiming.IDEAL,
-                 sync_timeout: float = 1.0,
+                 sync_timeout: float = 1.0, sync_loss_cycles: int = 8,
                  rpdo_timeout: int = 10, heartbeat_ms: int = 200, truth_stream: bool = False,
                  encoder_noise: float = 0.0, encoder_offsets: Optional[Sequence[float]] = None,
                  seed: Optional[int] = None, max_torque: int = codec.TORQUE_LIMIT_PERMILLE,
@@ -147,15 +172,28 @@ class PlantNode(PlantServices, CanNode):
                             + ", ".join(t.value for t in SetpointTiming)) from None
         if not (period > 0 and math.isfinite(period)):
             raise UserError(f"period {period!r}: expected a positive number of seconds")
-        if rpdo_timeout < 1:
-            raise UserError(f"rpdo_timeout {rpdo_timeout!r}: expected >= 1 SYNC periods")
+        if isinstance(rpdo_timeout, bool) or not isinstance(rpdo_timeout, int) or rpdo_timeout < 1:
+            raise UserError(f"rpdo_timeout {rpdo_timeout!r}: expected an integer >= 1 SYNC periods")
+        if isinstance(sync_loss_cycles, bool) or not isinstance(sync_loss_cycles, int) or sync_loss_cycles < 1:
+            raise UserError(f"sync_loss_cycles {sync_loss_cycles!r}: expected an integer >= 1")
+        if not (isinstance(sync_timeout, (int, float)) and math.isfinite(sync_timeout)
+                and sync_timeout > 0):
+            raise UserError(f"sync_timeout {sync_timeout!r}: expected a positive finite number "
+                            "of seconds")
+        if not (isinstance(heartbeat_ms, int) and heartbeat_ms > 0):
+            raise UserError(f"heartbeat_ms {heartbeat_ms!r}: expected a positive integer")
         self.period = float(period)
         self.setpoint_timing = setpoint_timing
         self.sync_timeout = float(sync_timeout)
+        self.sync_loss_cycles = sync_loss_cycles
         self.rpdo_timeout = int(rpdo_timeout)
         self.heartbeat_ms = int(heartbeat_ms)
         self.truth_stream = bool(truth_stream)
         self.encoders = Encoders(encoder_offsets, encoder_noise, seed)
+        # fault injection (can_bridge.faults): hook(i, drive, per mille) -> per mille the motor
+        # makes; it may change what the drive reports (drive.applied, internal limit) or fault it
+        self.drive_hook: Optional[Callable[[int, _DriveIO, int], int]] = None
+        self.faults = None     # the FaultLayer installed on this node, if any
         self.step_callbacks: list[Callable[[PlantStep], None]] = [on_step] if on_step else []
         self._lock = threading.RLock()
         self._owns_plant = plant is None
@@ -176,12 +214,16 @@ class PlantNode(PlantServices, CanNode):
         self._x_reset = self.x.copy()
         self._stop = threading.Event()
         self._thread: Optional[threading.Thread] = None
-        self._idle = 0.0
-        self._sync_armed = False
-        self._nonsync = 0
+        self._sync_armed = False    # the first SYNC since enabling has come
+        self._last_sync = 0.0       # time.monotonic() of the last SYNC
+        self._last_hb: Optional[float] = None   # of the master's last heartbeat
+        self._wd_at = math.inf      # earliest watchdog deadline (monotonic)
         self._emcy_queue: list[tuple[int, int, int, bytes]] = []
+        self._counter = 0           # of the last SYNC (a SYNC without one counts on from it)
+        self._enc_frames: list = [None, None, None]   # the encoder frames of the last SYNC
         hot_ids = (codec.SYNC_ID,) + codec.DRIVE_RPDO_IDS
-        svc_ids = (codec.NMT_ID,) + tuple(codec.SDO_RX_BASE + n for n in codec.SDO_NODES)
+        svc_ids = ((codec.NMT_ID, codec.MASTER_HEARTBEAT_ID)   # every node has an SDO server
+                   + tuple(codec.SDO_RX_BASE + n for n in codec.ALL_NODES))
         try:
             super().__init__(bus, hot_ids, svc_ids, on_frame)
         except BaseException:
@@ -193,16 +235,13 @@ class PlantNode(PlantServices, CanNode):
     def _setup_canopen(self) -> None:
         net = self.network
         self.local: dict[int, Any] = {}
-        for n in codec.DRIVE_NODES:
-            self.local[n] = net.create_node(n, objects.build(objects.DRIVE, self.heartbeat_ms))
-        for n in codec.ENCODER_NODES:
-            self.local[n] = net.create_node(n, objects.build(objects.ENCODER, self.heartbeat_ms))
-        self.local[codec.BENCH_NODE] = net.create_node(codec.BENCH_NODE,
-                                                       objects.build(objects.BENCH, self.heartbeat_ms))
+        for n in codec.ALL_NODES:
+            self.local[n] = net.create_node(
+                n, objects.build(objects.device(n).entries, self.heartbeat_ms, n))
         for n, node in self.local.items():
-            node.add_read_callback(self._make_read(n))
-            node.add_write_callback(self._make_write(n))
+            self._serve(n, node)
         net.subscribe(codec.NMT_ID, self._on_nmt)   # after the nodes' own NMT handlers
+        net.subscribe(codec.MASTER_HEARTBEAT_ID, self._on_master_heartbeat)
         for node in self.local.values():          # boot-up message, then pre-operational,
             node.nmt.send_command(codec.NMT_RESET_NODE)        # all before the SDO servers
             node.nmt.send_command(codec.NMT_PRE_OPERATIONAL)   # answer (the controller
@@ -212,7 +251,8 @@ class PlantNode(PlantServices, CanNode):
     def _controlword(self, i: int, cw: int) -> None:
         d = self.drives[i]
         was_enabled = d.sm.state == State.OPERATION_ENABLED
-        d.sm.controlword(cw)
+        if d.sm.controlword(cw) == [15]:      # fault reset: CiA 301's "error reset" EMCY
+            self._emcy_queue.append((codec.DRIVE_NODES[i], 0x0000, 0x00, b""))
         if d.sm.state != State.OPERATION_ENABLED:
             d.latched = d.pending = 0
             d.applied = 0
@@ -220,12 +260,49 @@ class PlantNode(PlantServices, CanNode):
             d.consecutive_missed = 0
             if not any(x.sm.state == State.OPERATION_ENABLED for x in self.drives):
                 self._sync_armed = False   # re-armed by the first SYNC after enabling
-                self._idle = 0.0
         elif not was_enabled:
             d.clear()
-            self._idle = 0.0   # the SYNC watchdog counts from enabling, not from the last trial
+        self._arm_watchdogs()
 
-    def _fault(self, i: int, code: int, why: str) -> None:
+    # ------------------------------------------------------------------ watchdogs
+    def _sync_limit(self, d: _DriveIO) -> float:
+        if d.cycle_us > 0:
+            return self.sync_loss_cycles * d.cycle_us * 1e-6
+        return self.sync_timeout
+
+    def _arm_watchdogs(self) -> None:
+        """Recompute the earliest deadline (call with the lock held, after any change)."""
+        t = math.inf
+        for d in self.drives:
+            if d.sm.state != State.OPERATION_ENABLED:
+                continue
+            if self._sync_armed:
+                t = min(t, self._last_sync + self._sync_limit(d))
+            if d.hb_ms > 0 and d.hb_node == codec.MASTER_NODE and self._last_hb is not None:
+                t = min(t, self._last_hb + d.hb_ms * 1e-3)
+        self._wd_at = t
+
+    def _on_master_heartbeat(self, can_id, data, timestamp) -> None:
+        with self._lock:
+            self._last_hb = time.monotonic()
+            self._arm_watchdogs()
+
+    def _watchdog(self, now: float) -> None:
+        with self._lock:
+            for i, d in enumerate(self.drives):
+                if d.sm.state != State.OPERATION_ENABLED:
+                    continue
+                if self._sync_armed and now >= self._last_sync + self._sync_limit(d):
+                    self._fault(i, codec.EMCY_SYNC_TIMEOUT, "SYNC timeout")
+                elif (d.hb_ms > 0 and d.hb_node == codec.MASTER_NODE and self._last_hb is not None
+                      and now >= self._last_hb + d.hb_ms * 1e-3):
+                    self._fault(i, codec.EMCY_HEARTBEAT, "master heartbeat lost")
+            if not any(d.sm.state == State.OPERATION_ENABLED for d in self.drives):
+                self._sync_armed = False
+            self._arm_watchdogs()
+        self._flush_emcy()
+
+    def _fault(self, i: int, code: int, why: str, emcy: bool = True) -> None:
         d = self.drives[i]
         if d.sm.state == State.FAULT:
             return
@@ -233,7 +310,11 @@ class PlantNode(PlantServices, CanNode):
         d.clear()
         self.stats["faults"] += 1
         self.errors.append(f"drive {codec.DRIVE_NODES[i]}: {why}")
-        self._emcy_queue.append((codec.DRIVE_NODES[i], code, 0x11, why.encode()[:5]))
+        d.history.insert(0, code)           # 0x1003: newest at sub 1
+        del d.history[objects.ERROR_HISTORY_DEPTH:]
+        if emcy:   # False: a fault seen only in the statusword (fault injection)
+            self._emcy_queue.append((codec.DRIVE_NODES[i], code, objects.error_register(code),
+                                     why.encode()[:5]))
 
     def inject_fault(self, drive: int, code: int = codec.EMCY_INJECTED) -> None:
         """Fault drive `drive` (1..3) as if its hardware had failed (reliability tests)."""
@@ -244,6 +325,8 @@ class PlantNode(PlantServices, CanNode):
     def _flush_emcy(self) -> None:
         while self._emcy_queue:
             node, code, reg, data = self._emcy_queue.pop(0)
+            if self.nmt_state[node] == codec.NMT_STOPPED:
+                continue                    # CiA 301: no EMCY in Stopped (0x1003 keeps it)
             try:
                 self.local[node].emcy.send(code, reg, data)
                 self.stats["emcy"] += 1
@@ -285,10 +368,10 @@ class PlantNode(PlantServices, CanNode):
         drives = self.drives
         with self._lock:
             self._sync_armed = any(d.sm.state == State.OPERATION_ENABLED for d in drives)
-            self._idle = 0.0
-            self._nonsync = 0
+            self._last_sync = time.monotonic()
             ideal = self.setpoint_timing == SetpointTiming.IDEAL
             tau = [0.0, 0.0, 0.0]
+            hook = self.drive_hook
             for i, d in enumerate(drives):
                 d.sm.on_sync()
                 if d.sm.state == State.OPERATION_ENABLED and d.armed:
@@ -309,6 +392,8 @@ class PlantNode(PlantServices, CanNode):
                 if not d.sm.torque_enabled:
                     cmd = 0
                 d.applied = cmd
+                if hook is not None:
+                    cmd = hook(i, d, cmd)
                 tau[i] = cmd * codec.TORQUE_UNIT
             self.stats["sync"] += 1
             if self._fresh:
@@ -327,7 +412,7 @@ class PlantNode(PlantServices, CanNode):
             # close the burst; the controller uses that to spot a lost encoder reading)
             frames: list[tuple[int, Optional[bytes]]] = []
             nmt = self.nmt_state
-            enc = self.encoders.frames(k, (x[0], x[1], x[2]), counter)
+            enc = self._enc_frames = self.encoders.frames(k, (x[0], x[1], x[2]), counter)
             for i, n in enumerate(codec.ENCODER_NODES):
                 if nmt[n] == codec.NMT_OPERATIONAL and enc[i] is not None:
                     frames.append((codec.ENCODER_IDS[i], enc[i]))
@@ -335,10 +420,11 @@ class PlantNode(PlantServices, CanNode):
                 for i in range(3):
                     frames.append((codec.TRUTH_IDS[i], codec.encode_truth(x[i], x[3 + i])))
             for i, n in enumerate(codec.DRIVE_NODES):
-                if nmt[n] == codec.NMT_OPERATIONAL:
-                    d = drives[i]
+                d = drives[i]
+                if nmt[n] == codec.NMT_OPERATIONAL and d.tpdo.valid:
                     frames.append((codec.DRIVE_TPDO_IDS[i],
                                    codec.encode_tpdo(d.sm.statusword(), d.applied)))
+            self._arm_watchdogs()
             step = PlantStep(k, counter, self.plant.time, x.copy(), self._tau)
         self.port.send_many(frames)
         self.stats["tx"] += len(frames)
@@ -353,10 +439,10 @@ class PlantNode(PlantServices, CanNode):
             return
         cw, target = codec.decode_rpdo(data)
         with self._lock:
-            if self.nmt_state[codec.DRIVE_NODES[i]] != codec.NMT_OPERATIONAL:
+            d = self.drives[i]
+            if self.nmt_state[codec.DRIVE_NODES[i]] != codec.NMT_OPERATIONAL or not d.rpdo.valid:
                 self.stats["rpdo_ignored"] += 1
                 return
-            d = self.drives[i]
             self._controlword(i, cw)
             d.rpdo_rx += 1
             self.stats["rpdo"] += 1
@@ -372,41 +458,37 @@ class PlantNode(PlantServices, CanNode):
         if len(self.errors) < 100:
             self.errors.append(why)
 
-    def _watchdog(self, elapsed: float) -> None:
-        if not self._sync_armed:
-            return
-        self._idle += elapsed
-        if self._idle >= self.sync_timeout:
-            with self._lock:
-                for i, d in enumerate(self.drives):
-                    if d.sm.state == State.OPERATION_ENABLED:
-                        self._fault(i, codec.EMCY_SYNC_TIMEOUT, "SYNC timeout")
-                self._sync_armed = False
-            self._flush_emcy()
-
     def _loop(self) -> None:
         recv = self.port.recv
         sync_id = codec.SYNC_ID
         rpdo = {fid: i for i, fid in enumerate(codec.DRIVE_RPDO_IDS)}
-        poll = min(_POLL, max(self.sync_timeout / 4, 1e-3))
+        now = time.monotonic
         try:
             while not self._stop.is_set():
-                r = recv(poll)
-                if r is None:
-                    self._watchdog(poll)
-                    continue
+                t = now()
+                if t >= self._wd_at:
+                    # past a deadline: first what is queued (this thread may have been off
+                    # the CPU while SYNC arrived); only an empty queue is a loss
+                    r = recv(0.0)
+                    if r is None:
+                        self._watchdog(now())
+                        continue
+                else:
+                    r = recv(min(_POLL, self._wd_at - t))
+                    if r is None:
+                        continue
                 fid, data = r
                 if fid == sync_id:
-                    if len(data) != 1:
-                        self._bad(f"SYNC: {len(data)} data bytes, expected 1")
+                    if len(data) == 1:
+                        self._counter = data[0]
+                    elif not data:          # CiA 301 SYNC without a counter: count on
+                        self._counter = self._counter % codec.SYNC_COUNTER_MAX + 1
+                    else:
+                        self._bad(f"SYNC: {len(data)} data bytes, expected 0 or 1")
                         continue
-                    self._on_sync(data[0])
+                    self._on_sync(self._counter)
                 elif fid in rpdo:
                     self._on_rpdo(rpdo[fid], data)
-                    self._nonsync += 1
-                    if self._nonsync >= 256:   # frames but no SYNC: watchdog still runs
-                        self._nonsync = 0
-                        self._watchdog(poll)
                 elif fid == canbus.ERROR_FRAME:
                     self.stats["error_frames"] += 1
                 else:

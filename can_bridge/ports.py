@@ -38,7 +38,8 @@ class Port:
         self.rx = 0
         self.error_frames = 0
 
-    # subclasses implement _send(id, data) and _recv(timeout) -> (id, data, ts) | None
+    # subclasses implement _send(id, data) and _recv(timeout) -> (id, data, ts) | None, where
+    # a frame that is not a standard data frame comes as (ERROR_FRAME, its can.Message, ts)
     def send(self, arb_id: int, data: bytes) -> None:
         self._send(arb_id, data)
         self.tx += 1
@@ -59,19 +60,21 @@ class Port:
             return None
         self.rx += 1
         arb_id, data, ts = r
-        if arb_id == ERROR_FRAME:
+        if arb_id == ERROR_FRAME:   # rare: the frame as it was (id, flags), for the log
             self.error_frames += 1
+            if self.on_frame is not None:
+                self.on_frame(data, "rx")
+            return arb_id, bytes(data.data)
         if self.on_frame is not None:
-            self.on_frame(can.Message(timestamp=ts or time.time(),
-                                      arbitration_id=max(arb_id, 0), data=data,
-                                      is_extended_id=False, is_rx=True,
-                                      is_error_frame=arb_id == ERROR_FRAME), "rx")
+            self.on_frame(can.Message(timestamp=ts or time.time(), arbitration_id=arb_id,
+                                      data=data, is_extended_id=False, is_rx=True), "rx")
         return arb_id, data
 
     def drain(self) -> int:
-        """Discard everything already received; returns how many frames."""
+        """Discard everything already received (the frame hook still sees it); returns how
+        many frames."""
         n = 0
-        while self._recv(0.0) is not None:
+        while self.recv(0.0) is not None:
             n += 1
         return n
 
@@ -83,8 +86,19 @@ class Port:
         if msg is None:
             return None
         if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
-            return (ERROR_FRAME, bytes(msg.data), msg.timestamp)
+            return (ERROR_FRAME, msg, msg.timestamp)
         return (msg.arbitration_id, bytes(msg.data), msg.timestamp)
+
+
+def _odd_frame(can_id: int, dlc: int, data: bytes, ts: float, size: int = 16) -> can.Message:
+    """A SocketCAN frame that is no standard data frame (extended, remote, error, or a CAN FD
+    frame of `size` bytes), as a can.Message with its real id and flags."""
+    extended = bool(can_id & CAN_EFF_FLAG)
+    return can.Message(timestamp=ts, arbitration_id=can_id & (0x1FFFFFFF if extended else 0x7FF),
+                       is_extended_id=extended, is_remote_frame=bool(can_id & CAN_RTR_FLAG),
+                       is_error_frame=bool(can_id & CAN_ERR_FLAG) or size != 16,
+                       dlc=min(dlc, 8), data=b"" if can_id & CAN_RTR_FLAG else data[:min(dlc, 8)],
+                       is_rx=True)
 
 
 class VirtualPort(Port):
@@ -247,11 +261,11 @@ class SocketcanPort(Port):
                 ts = sec + nsec * 1e-9
             h.controllen = mm.CTRL
             if msgs[i].len != 16:
-                out.append((ERROR_FRAME, b"", ts))
+                out.append((ERROR_FRAME, _odd_frame(0, 0, b"", ts, msgs[i].len), ts))
                 continue
             can_id, dlc, data = _CAN_FRAME.unpack_from(buf, 16 * i)
             if can_id & (CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG):
-                out.append((ERROR_FRAME, data[:min(dlc, 8)], ts))
+                out.append((ERROR_FRAME, _odd_frame(can_id, dlc, data, ts), ts))
             else:
                 out.append((can_id, data[:dlc], ts))
         self._rx = out
@@ -269,10 +283,10 @@ class SocketcanPort(Port):
         except (BlockingIOError, socket.timeout):
             return None
         if len(buf) != 16:
-            return (ERROR_FRAME, b"", ts)
+            return (ERROR_FRAME, _odd_frame(0, 0, b"", ts, len(buf)), ts)
         can_id, dlc, data = _CAN_FRAME.unpack(buf)
         if can_id & (CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG):
-            return (ERROR_FRAME, data[:min(dlc, 8)], ts)
+            return (ERROR_FRAME, _odd_frame(can_id, dlc, data, ts), ts)
         return (can_id, data[:dlc], ts)
 
     def _recvmsg(self, flags: int):

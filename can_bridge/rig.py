@@ -34,6 +34,7 @@ from plants.params import X0
 if TYPE_CHECKING:
     from can_bridge.controller_node import ControllerNode
     from can_bridge.plant_node import PlantNode
+    from can_bridge.faults import RigFaults
     from can_bridge.truth import TruthListener, TruthRecorder
 
 
@@ -68,10 +69,15 @@ class PlantProcess:
     setpoint_timing: SetpointTiming = SetpointTiming.IDEAL
     x0: Optional[tuple] = None
     truth_stream: bool = False
-    sync_timeout: float = 1.0
+    sync_timeout: float = 1.0      # SYNC loss when the master configures no cycle (lockstep)
+    sync_loss_cycles: int = 8      # SYNC loss after this many communication cycles (0x1006)
     rpdo_timeout: int = 10
     null_plant: bool = False
     sched: Scheduling = Scheduling.DEFAULT
+    encoder_fault_at: Optional[int] = None   # benches: encoder 1 invalid (OCF = 0) from step k on
+    faults: tuple = ()             # can_bridge.faults specs as dicts (all of them: indices count)
+    first_trial: int = 0           # the trial the next bench reset starts (resume)
+    fault_log: Optional[str] = None   # where a child appends its injection records (JSON lines)
 
     def to_json(self) -> str:
         d = asdict(self)
@@ -86,6 +92,7 @@ class PlantProcess:
             d["setpoint_timing"] = SetpointTiming(d["setpoint_timing"])
             d["sched"] = Scheduling(d["sched"])
             d["x0"] = None if d["x0"] is None else tuple(d["x0"])
+            d["faults"] = tuple(d.get("faults", ()))
             return cls(**d)
         except (ValueError, KeyError, TypeError) as exc:
             raise UserError(f"plant specification: not a valid blob ({exc})") from None
@@ -95,12 +102,26 @@ class PlantProcess:
         from can_bridge.plant_node import PlantNode
 
         p = self.plant
-        return PlantNode(self.bus, NullPlant(self.period) if self.null_plant else None,
+        node = PlantNode(self.bus, NullPlant(self.period) if self.null_plant else None,
                          fmu=p.fmu or None, params=p.params, x0=self.x0, period=self.period,
                          setpoint_timing=self.setpoint_timing, sync_timeout=self.sync_timeout,
-                         rpdo_timeout=self.rpdo_timeout, truth_stream=self.truth_stream,
+                         sync_loss_cycles=self.sync_loss_cycles, rpdo_timeout=self.rpdo_timeout,
+                         truth_stream=self.truth_stream,
                          encoder_noise=p.encoder_noise, seed=p.seed, on_step=on_step,
                          on_frame=on_frame)
+        if self.encoder_fault_at is not None:
+            k0 = self.encoder_fault_at
+
+            def invalid(k, sample):
+                if sample.joint == 0 and k >= k0:
+                    sample.ocf = False
+                return sample
+
+            node.encoders.hook = invalid
+        if self.faults:
+            from can_bridge.faults import FaultLayer
+            FaultLayer.from_process(self).install(node)
+        return node
 
 
 def _die_with_parent() -> None:   # runs in the child between fork and exec
@@ -117,6 +138,7 @@ def start_plant_process(spec: PlantProcess, quiet: bool = True) -> subprocess.Po
     env = dict(os.environ)
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env["HIL_PARENT_PID"] = str(os.getpid())   # the parent may die before PDEATHSIG is set
     return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL if quiet else None,
                             stderr=None, preexec_fn=_die_with_parent)
 
@@ -145,13 +167,23 @@ class RigSpec:
     null_plant: bool = False       # stand-in without physics (benchmarks of the wire)
     sched: Scheduling = Scheduling.DEFAULT
     controller: dict = field(default_factory=dict)   # extra ControllerNode options
+    plant_options: dict = field(default_factory=dict)   # extra PlantProcess fields (benches)
+    bench: Optional[bool] = None   # use the bench node: None = if it answers and we started
+                                   # the plant, True = require it, False = never (the robot)
+    connect_timeout: Optional[float] = None   # s; None: 30 for a plant we start, else 5
+    faults: tuple = ()             # can_bridge.faults.FaultSpec; none: no fault layer at all
+    first_trial: int = 0           # index of the first trial run on this rig (resume)
 
-    def plant_process(self, bus: str, truth_stream: bool) -> PlantProcess:
+    def plant_process(self, bus: str, truth_stream: bool,
+                      fault_log: Optional[str] = None) -> PlantProcess:
+        plant_side = any(f.layer != "host" for f in self.faults)
         return PlantProcess(bus=bus, period=self.period, plant=self.plant,
                             setpoint_timing=self.wire.setpoint_timing,
                             x0=tuple(self.x0), truth_stream=truth_stream,
                             rpdo_timeout=self.rpdo_timeout, null_plant=self.null_plant,
-                            sched=self.sched)
+                            sched=self.sched,
+                            faults=tuple(f.as_dict() for f in self.faults) if plant_side else (),
+                            first_trial=self.first_trial, fault_log=fault_log, **self.plant_options)
 
 
 @dataclass
@@ -161,6 +193,7 @@ class Rig:
     plant: Optional[PlantNode] = None           # the stand-in, in this process
     proc: Optional[subprocess.Popen] = None     # the stand-in, in a child process
     truth: Optional[TruthRecorder | TruthListener] = None   # None: no ground truth
+    faults: Optional[RigFaults] = None          # injection records, host faults; None: no faults
 
     def close(self) -> None:
         try:
@@ -173,6 +206,8 @@ class Rig:
                 self.plant.close()
             if self.proc is not None:
                 stop_plant_process(self.proc)
+            if self.faults is not None:
+                self.faults.close()
 
     def __enter__(self) -> "Rig":
         return self
@@ -191,20 +226,30 @@ def open_rig(spec: RigSpec, on_frame: Optional[FrameHook] = None) -> Rig:
         raise UserError("--no-plant: the virtual bus lives in this process, so its plant must too")
     rig = Rig(spec, None)
     try:
+        fault_log = None
+        if spec.faults:
+            from can_bridge.faults import rig_faults
+            rig.faults, fault_log = rig_faults(spec, bus.is_virtual)
         if bus.is_virtual:
             rig.plant = spec.plant_process(bus.text, truth_stream=False).node().start()
+            if rig.faults is not None:
+                rig.faults.layer = rig.plant.faults
             if spec.truth:
                 from can_bridge.truth import TruthRecorder
                 rig.truth = TruthRecorder(rig.plant)
         elif w.start_plant:
-            rig.proc = start_plant_process(spec.plant_process(bus.text, truth_stream=spec.truth))
+            rig.proc = start_plant_process(spec.plant_process(bus.text, truth_stream=spec.truth,
+                                                              fault_log=fault_log))
         options = dict(period=spec.period, timing=w.timing, sensing=w.sensing,
                        estimator=w.estimator, bandwidth=w.bandwidth,
-                       measure_timeout=w.measure_timeout, on_frame=on_frame)
+                       measure_timeout=w.measure_timeout, heartbeat_ms=w.heartbeat_ms,
+                       heartbeat_timeout_ms=w.heartbeat_timeout_ms,
+                       torque_tolerance=w.torque_tolerance, on_frame=on_frame)
         rig.ctl = ControllerNode(bus, **{**options, **spec.controller})
         try:
-            rig.ctl.connect(timeout=30.0 if rig.proc else 5.0,
-                            bench=None if w.start_plant else False)
+            bench = spec.bench if spec.bench is not None else (None if w.start_plant else False)
+            timeout = spec.connect_timeout or (30.0 if rig.proc else 5.0)
+            rig.ctl.connect(timeout=timeout, bench=bench)
         except UserError:
             if rig.proc is not None and rig.proc.poll() is not None:
                 raise UserError(f"the plant process exited with status {rig.proc.returncode} "

@@ -7,7 +7,7 @@ from enum import StrEnum
 from pathlib import Path
 
 from plants.fields import Settings, SettingError, choice, flag, number, table, text
-from plants.params import check_arm_overrides
+from plants.params import TRUE, check_arm_overrides
 
 
 class Timing(StrEnum):
@@ -55,7 +55,16 @@ class WireSettings(Settings):
     estimator: EstimatorName = choice(EstimatorName.ALPHA_BETA)
     bandwidth: float = number(40.0, positive=True)
     start_plant: bool = flag(True)
-    measure_timeout: float = number(1.0, positive=True)
+    measure_timeout: float = number(0.1, positive=True)    # s per step, for the step's own frames
+    heartbeat_ms: int = number(10, positive=True, integer=True)          # the master's heartbeat
+    heartbeat_timeout_ms: int = number(100, positive=True, integer=True)  # the drives consume it
+    torque_tolerance: int = number(1, nonneg=True, integer=True)  # per mille, torque actual check
+    max_missed_fraction: float = number(0.01, lo=0.0, hi=1.0)  # real time: share of N a trial may miss
+
+    def check(self) -> None:
+        if not self.heartbeat_ms < self.heartbeat_timeout_ms <= 0xFFFF:
+            raise SettingError("heartbeat_timeout_ms", f"expected more than heartbeat_ms = "
+                               f"{self.heartbeat_ms} and at most 65535, got {self.heartbeat_timeout_ms}")
 
 
 @dataclass(frozen=True)
@@ -70,3 +79,8 @@ class PlantSettings(Settings):
     def check(self) -> None:
         if self.fmu and not Path(self.fmu).is_file():
             raise SettingError("fmu", f"expected the path of an .fmu file, {self.fmu!r} does not exist")
+        # the ranges of ArmParams, checked here rather than when the plant starts
+        try:
+            TRUE.with_values(**self.params)
+        except ValueError as exc:
+            raise SettingError("params", str(exc)) from None

@@ -3,7 +3,12 @@
 For j = 0..n: send SYNC j (lockstep: in one burst after step j-1's setpoints), collect the
 answer (encoder frames carrying the SYNC counter, bench truth, the drives' TPDOs, which
 close the burst), judge it, estimate x_j, call the policy, clamp, encode and send (or
-queue for the next burst). A fault raises `Abort`; the caller makes the drives safe.
+queue for the next burst). A fault raises `Abort`; the caller makes the drives safe. Besides the answer itself, every
+step checks that each drive applied a torque the controller commanded: its torque actual
+must equal (within `torque_tolerance` per mille) the setpoint latched at this SYNC or at
+the one before (CST drives apply a setpoint one cycle later), or, rarely, one of the last
+RECENT: lost RPDOs make a drive hold an older one until its RPDO watchdog fires. No
+internal-limit bit may show in the statusword; anything else is a rogue torque.
 Per-frame work is kept to dictionary look-ups and struct unpacking: this is the 1 kHz path.
 """
 from __future__ import annotations
@@ -14,26 +19,38 @@ import traceback
 
 import numpy as np
 
+from collections import deque
+
 from can_bridge import codec
 from can_bridge.bus import ERROR_FRAME
-from can_bridge.cia402 import CW_ENABLE_OPERATION, is_fault, is_operation_enabled
+from can_bridge.cia402 import (CW_ENABLE_OPERATION, SW_INTERNAL_LIMIT, is_fault,
+                               is_operation_enabled)
 from can_bridge.record import MissReason, RunRecord
 from can_bridge.settings import Sensing, Timing
 from plants.params import TORQUE_LIMIT
 
 
+RECENT = 10   # cycles a drive may hold a setpoint without RPDO (its RPDO watchdog's default)
+
+
 class Abort(Exception):
-    """A fault that ends the run: the message says which step and why."""
+    """A fault that ends the run: the message says which step and why; `node` names a
+    drive whose EMCY explains it (looked up after the drives are safe)."""
+
+    def __init__(self, message: str, node: int | None = None):
+        super().__init__(message)
+        self.node = node
 
 
 class Answer:
     """What arrived for one SYNC."""
 
     __slots__ = ("encoders", "drives", "truth_mask", "fresh", "counts", "valid", "truth",
-                 "complete")
+                 "complete", "torque")
 
     def __init__(self) -> None:
         self.encoders = self.drives = self.truth_mask = 0   # bit masks of joints heard
+        self.torque = [0, 0, 0]  # torque actual, per mille
         self.fresh = False      # an encoder frame answering this SYNC has arrived
         self.counts = [-1, -1, -1]
         self.valid = [False, False, False]
@@ -70,12 +87,17 @@ def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, 
     bad_run = [0, 0, 0]     # consecutive unusable readings per encoder
     missed_run = 0          # consecutive periods without a complete answer (real time)
     late_frames: list[tuple[int, bytes]] = []   # real time: setpoints that missed their slot
+    late_permille = [0, 0, 0]
     outbox: list[tuple[int, bytes]] = []        # lockstep: setpoints for the next burst
     est_x, q_meas, enc_raw, enc_status, enc_valid = (rec.x, rec.q_meas, rec.enc_raw,
                                                      rec.enc_status, rec.enc_valid)
     statusword, torque_actual, truth_x = rec.statusword, rec.torque_actual, rec.truth_x
     spin = node.spin
-    lockstep_timeout = node.measure_timeout
+    step_timeout = node.measure_timeout
+    tol = node.torque_tolerance
+    latched = [0, 0, 0]         # per mille the drives hold: the last setpoints sent
+    latched_now = latched_before = (0, 0, 0)   # ... when SYNC j and SYNC j-1 left
+    recent = deque([(0, 0, 0)], maxlen=RECENT)  # ... at the last RECENT SYNCs
     t0 = now() + (2 * T if realtime else 0.0)
     rec.t0 = t0
     for j in range(n + 1):
@@ -98,6 +120,8 @@ def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, 
             outbox = []
         else:
             send(codec.SYNC_ID, bytes((c,)))
+        latched_before, latched_now = latched_now, tuple(latched)
+        recent.append(latched_now)
         cnt["tx_sync"] += 1
         rec.t_sync[j] = t_sync
         if late_frames:    # late setpoints of the previous step: after this SYNC
@@ -105,25 +129,25 @@ def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, 
             cnt["tx_rpdo"] += len(late_frames)
             rec.t_sent[j - 1] = now()
             late_frames = []
-        # ---- collect the answer to SYNC j
-        deadline = t0 + (j + 1) * T if realtime else 0.0
-        left = deadline - t_sync   # the clock is read again only on a receive timeout
+            latched = list(late_permille)
+        # ---- collect the answer to SYNC j, by this step's own deadline: frames it does not
+        # need (stale readings, strangers) never extend it
+        deadline = t0 + (j + 1) * T if realtime else t_sync + step_timeout
+        span = T if realtime else step_timeout
+        left = deadline - t_sync
         a = Answer()
         while True:
-            if realtime:
-                if left <= 0:
-                    break
-                tmo = T   # power-of-two fractions of T: the socket timeout rarely changes
-                while tmo > left and tmo > T / 64:
-                    tmo *= 0.5
-                r = recv(tmo)
-                if r is None:
-                    left = deadline - now()
-                    continue
-            else:
-                r = recv(lockstep_timeout)
-                if r is None:
-                    break
+            if left <= 0:
+                break
+            tmo = span   # power-of-two fractions: the socket timeout rarely changes
+            while tmo > left and tmo > span / 64:
+                tmo *= 0.5
+            r = recv(tmo)
+            if r is None:
+                left = deadline - now()
+                continue
+            if not realtime:
+                left = deadline - now()
             fid, data = r
             i = encoder_of.get(fid)
             if i is not None:
@@ -155,6 +179,7 @@ def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, 
                 cnt["rx_tpdo"] += 1
                 statusword[j, i] = sw
                 torque_actual[j, i] = ta * unit
+                a.torque[i] = ta
                 a.drives |= 1 << i
                 if a.drives == 7:
                     a.complete = True
@@ -182,7 +207,7 @@ def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, 
         # ---- judge the answer
         if not a.complete:
             if not realtime:
-                raise Abort(f"SYNC {j}: no complete answer within {lockstep_timeout:g} s "
+                raise Abort(f"SYNC {j}: no complete answer within {step_timeout:g} s "
                             f"(missing: {', '.join(a.missing())})")
             missed_run += 1
             if j < n:
@@ -199,10 +224,18 @@ def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, 
             st = statusword[j, k]
             if not is_operation_enabled(st):
                 if is_fault(st):
-                    raise Abort(f"SYNC {j}: drive {k + 1} in Fault (statusword 0x{st:04X})"
-                                + node.last_emcy(codec.DRIVE_NODES[k]))
+                    raise Abort(f"SYNC {j}: drive {k + 1} in Fault (statusword 0x{st:04X})",
+                                node=codec.DRIVE_NODES[k])
                 raise Abort(f"SYNC {j}: drive {k + 1} not in Operation enabled "
                             f"(statusword 0x{st:04X})")
+            ta = a.torque[k]
+            if (abs(ta - latched_now[k]) > tol and abs(ta - latched_before[k]) > tol
+                    and all(abs(ta - old[k]) > tol for old in recent)):
+                raise Abort(f"SYNC {j}: drive {k + 1} applies {ta} per mille, commanded "
+                            f"{latched_now[k]} (rogue torque: a setpoint the controller did not send?)")
+            if st & SW_INTERNAL_LIMIT:
+                raise Abort(f"SYNC {j}: drive {k + 1} limits the torque (statusword 0x{st:04X}: "
+                            "internal limit active; max torque 0x6072 changed?)")
         valid = a.valid
         for k in range(3):
             if not a.encoders >> k & 1:
@@ -263,20 +296,22 @@ def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, 
             raise Abort(f"step {j}: policy returned non-finite torques [{u0}, {u1}, {u2}]")
         rec.u_policy[j] = (u0, u1, u2)
         frames = []
+        permille = [0, 0, 0]
         for k, uk in enumerate((u0, u1, u2)):
             if uk > lim:
                 uk, rec.clamped[j, k] = lim, True
             elif uk < -lim:
                 uk, rec.clamped[j, k] = -lim, True
-            p = codec.torque_to_permille(uk)
+            p = permille[k] = codec.torque_to_permille(uk)
             rec.u[j, k] = p * unit
             frames.append((rpdo_ids[k], codec.encode_rpdo(CW_ENABLE_OPERATION, p)))
         if realtime and t_p >= deadline:
             rec.miss[j], rec.miss_reason[j] = True, MissReason.POLICY_LATE
-            late_frames = frames
+            late_frames, late_permille = frames, permille
             rec.steps_done += 1
             continue
         rec.steps_done += 1
+        latched = permille   # before the next SYNC: in its burst (lockstep) or just now
         if realtime:
             send_many(frames)
             cnt["tx_rpdo"] += 3

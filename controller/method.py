@@ -70,3 +70,21 @@ class Method(Protocol):
     def reference(self) -> Optional[np.ndarray]:
         """The states (N+1, n) the current policy's updates are measured against, or None."""
         ...
+
+
+@runtime_checkable
+class TimedPolicy(Protocol):
+    """A policy that measures its own phases per call that does the work (RTI: the
+    preparation and the feedback phase of each re-optimisation), in seconds."""
+
+    @property
+    def phase_times(self) -> dict[str, np.ndarray]: ...
+
+
+@runtime_checkable
+class LearningMethod(Protocol):
+    """A method that re-identifies its model between trials (HIL-OC with learning):
+    `model_reports[k]` describes the model after trial k (estimates, uncertainty, residual)."""
+
+    model_reports: list[dict]
+    learner: object   # .save(path): the learned model as a params file

@@ -20,7 +20,7 @@ import math
 import numpy as np
 
 from plants.arm import ArmModel
-from plants.fields import Settings, SettingError, choice, flag, number, table, vector
+from plants.fields import Settings, SettingError, choice, flag, number, table, text, vector
 from plants.lti import LTISystem
 from plants.params import NOMINAL, PRESETS, TORQUE_LIMIT, X0, check_arm_overrides
 
@@ -162,8 +162,8 @@ class LQRProblem(OCP):
     @classmethod
     def make(cls, system: LTISystem, Q: np.ndarray, R: np.ndarray, x0: np.ndarray, lo, hi,
              dt: float, N: int) -> "LQRProblem":
-        """The cost is the true one: discretised with the *true* system, since the cost of a
-        trial is what the real plant's trajectory costs."""
+        """The period's cost is discretised exactly with `system`: a controller passes its
+        model (it knows nothing else); an evaluation of trials passes the true system."""
         check_pd("R", R)
         Qd, Sd, Rd = system.discretize_cost(np.asarray(Q, float), np.asarray(R, float), dt)
         m = system.m
@@ -352,6 +352,18 @@ class ArmDiscreteModel:
 Preset = StrEnum("Preset", {name: name for name in PRESETS})
 
 
+# Memory per step of a trial, measured (peak RSS of `hil run`, virtual bus, 2 trials): 113
+# MiB at 4000 steps, 293 at 32000, 523 at 64000, i.e. 85 MiB + 7.5 kB per step (the sweep's
+# (N, 6, 6) arrays alone peak at 4.4 kB per step, tracemalloc); 10 kB with margin. 200k
+# steps keep a session under 2 GiB, well under a 24 GiB machine. (Reading a log back,
+# analyze or resume, holds about 16 kB per step of every trial.)
+MAX_STEPS = 200_000
+SESSION_BYTES_PER_STEP = 10_000
+# Larger weights overflow the cost's derivatives or the sweep's eigenvalue floor (1e308:
+# LinAlgError); 1e12 still runs a session end to end (checked at T = 0.2 s).
+MAX_WEIGHT = 1e12
+
+
 @dataclass(frozen=True)
 class ArmTask(Settings):
     """The reaching task of Section VI (the [task] section); `problem()` builds it."""
@@ -368,6 +380,15 @@ class ArmTask(Settings):
         steps = self.T / self.dt
         if abs(steps - round(steps)) > 1e-9 * steps:
             raise SettingError("T", f"expected a multiple of task.dt = {self.dt} s, got {self.T} s")
+        if round(steps) > MAX_STEPS:
+            gib = SESSION_BYTES_PER_STEP * 100_000 / 2**30
+            raise SettingError("T", f"{self.T:g} s at dt = {self.dt:g} s is {round(steps)} steps; "
+                               f"at most {MAX_STEPS} steps fit (about {gib:.1f} GiB per 100k steps)")
+        for name in ("Q", "R"):
+            for i, w in enumerate(getattr(self, name)):
+                if w > MAX_WEIGHT:
+                    raise SettingError(f"{name}[{i}]", f"expected a weight of at most {MAX_WEIGHT:g}, "
+                                       f"got {w!r}")
         if self.u_max > TORQUE_LIMIT:
             raise SettingError("u_max", f"expected at most the drives' limit {TORQUE_LIMIT} N m, "
                                f"got {self.u_max}")
@@ -386,7 +407,25 @@ class ModelSettings(Settings):
     preset: Preset = choice(Preset.NOMINAL)
     params: dict = table(check_arm_overrides)
     substeps: int = number(1, positive=True, integer=True)
+    params_file: str = text("")   # a learned model (controller.learning save): under `params`
+
+    def check(self) -> None:
+        # the range rules live in ArmParams: building the parameters here is the check
+        learned = {}
+        if self.params_file:
+            from controller.learning import load_params_file
+            try:
+                learned = load_params_file(self.params_file)
+            except ValueError as exc:
+                raise SettingError("params_file", str(exc)) from None
+        try:
+            arm = PRESETS[self.preset].with_values(**{**learned, **self.params})
+        except ValueError as exc:
+            raise SettingError("params", str(exc)) from None
+        object.__setattr__(self, "_arm_params", arm)   # not a field: as_dict, ==, hash ignore it
+
+    def arm_params(self):
+        return self._arm_params
 
     def model(self, dt: float) -> ArmDiscreteModel:
-        params = PRESETS[self.preset].with_values(**self.params)
-        return ArmDiscreteModel(ArmModel(params), dt, self.substeps)
+        return ArmDiscreteModel(ArmModel(self._arm_params), dt, self.substeps)

@@ -1,15 +1,20 @@
 """Reading session logs: summaries, plots in the style of the paper's Fig. 3, comparisons,
 and export of the CAN traffic through python-can's writers.
 
-A log that was cut short (no summary section) is read record by record up to its last
-complete chunk.
+A log is read record by record in file order (mcap's StreamReader), never through its
+summary section, so a file cut at any byte (kill -9, power loss, full disk) gives every
+record before the cut: the metadata and attachments at its start, and every chunk that
+was wholly written (each trial ends with one, see harness/mcap_log.py). Reading stops at
+the first incomplete or corrupt record; `Log.truncated` and `Log.recovered` say so.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+import io
 import json
 import math
 from pathlib import Path
+import zlib
 
 import numpy as np
 
@@ -21,15 +26,20 @@ class Log:
     path: Path
     metadata: dict = field(default_factory=dict)
     attachments: dict = field(default_factory=dict)
-    messages: dict = field(default_factory=dict)     # topic -> list of (log_time, dict)
+    messages: dict = field(default_factory=dict)     # topic -> list of (log_time, dict), log-time order
     raw: list = field(default_factory=list)          # (topic, log_time, bytes), file order
-    truncated: bool = False
+    truncated: bool = False                          # the file does not end with a whole MCAP footer
+    recovered: str = ""                              # what was read, and where and why it stopped
 
     def topic(self, name: str) -> list:
         return self.messages.get(name, [])
 
     def trials(self) -> list[dict]:
-        """Per trial: index, summary (or None), complete, X (N+1, 6), U (N, 3)."""
+        """Per trial: index, summary (or None), complete, X (N+1, 6), U (N, 3).
+
+        Complete: the summary (written after all of the trial's frames, steps and truth, so
+        in a cut file it is present only if they all are) and every step up to the final one.
+        """
         steps: dict[int, dict[int, dict]] = {}
         for _, m in self.topic("/controller/step"):
             steps.setdefault(m["trial"], {})[m["j"]] = m
@@ -50,36 +60,160 @@ class Log:
         return out
 
 
+class _Corrupt(Exception):
+    """A whole record that cannot be used (bad CRC, undecodable content)."""
+
+
+def _decompress(chunk) -> bytes:
+    if chunk.compression == "zstd":
+        import zstandard
+        data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        import lz4.frame
+        data = lz4.frame.decompress(chunk.data)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise _Corrupt(f"unknown compression {chunk.compression!r}")
+    if len(data) != chunk.uncompressed_size:
+        raise _Corrupt(f"chunk is {len(data)} bytes, expected {chunk.uncompressed_size}")
+    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise _Corrupt("chunk CRC mismatch")
+    return data
+
+
+def _chunk_records(chunk) -> list:
+    """The records in a chunk (schemas, channels, messages), all or none."""
+    from mcap.exceptions import EndOfFile
+    from mcap.stream_reader import StreamReader
+
+    data = _decompress(chunk)
+    bio = io.BytesIO(data)
+    out, end = [], 0
+    try:
+        for rec in StreamReader(bio, skip_magic=True, record_size_limit=len(data)).records:
+            out.append(rec)
+            end = bio.tell()
+    except EndOfFile:
+        pass        # a chunk's records simply end; a partial one is caught below
+    if end != len(data):
+        raise _Corrupt(f"chunk content ends inside a record at {end} of {len(data)} bytes")
+    return out
+
+
+def _decode_json(datas: list[bytes], topics: list[str]) -> list:
+    """Each message as JSON: one json.loads of a chunk's messages joined as an array (3x
+    faster than one call each: the JSON decoder's per-call cost dominates for small
+    messages), one by one only when that fails, to name the message that does not decode.
+    (A CRC-checked chunk from this writer holds one json.dumps'ed object per message.)"""
+    if not datas:
+        return []
+    try:
+        out = json.loads(b"[" + b",".join(datas) + b"]")
+        if len(out) == len(datas):
+            return out
+    except ValueError:
+        pass
+    out = []
+    for data, topic in zip(datas, topics):
+        try:
+            out.append(json.loads(data))
+        except ValueError as exc:
+            raise _Corrupt(f"a message on {topic} is not JSON ({exc})") from None
+    return out
+
+
 def open_log(path: str | Path) -> Log:
-    from mcap.reader import NonSeekingReader
+    """Every complete record of an MCAP session log, in file order, from a file cut anywhere."""
+    from mcap.opcode import Opcode
+    from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Message, Metadata
+    from mcap.stream_reader import StreamReader
 
     p = Path(path)
     if not p.is_file():
         raise UserError(f"log not found: {p}")
     log = Log(p)
+    size = p.stat().st_size
+    topics: dict[int, str] = {}           # channel id -> topic
+    n_messages = 0
+    good = 0                              # end of the last complete record
+    reason = ""
+    data_end = footer = False
+
+    def take(recs):
+        """Add a batch of records (one chunk, or one top-level record): all or none."""
+        nonlocal n_messages
+        new_topics = dict(topics)
+        batch = []
+        for r in recs:
+            if isinstance(r, Channel):
+                new_topics[r.id] = r.topic
+            elif isinstance(r, Message):
+                topic = new_topics.get(r.channel_id)
+                if topic is None:
+                    raise _Corrupt(f"message on unknown channel {r.channel_id}")
+                batch.append((topic, r.log_time, r.data))
+        decoded = _decode_json([data for _, _, data in batch], [topic for topic, _, _ in batch])
+        topics.update(new_topics)
+        for (topic, t, data), m in zip(batch, decoded):
+            log.raw.append((topic, t, data))
+            log.messages.setdefault(topic, []).append((t, m))
+        n_messages += len(batch)
+
     with open(p, "rb") as fh:
         head = fh.read(8)
         if head[:5] != b"\x89MCAP":
             raise UserError(f"{p}: not an MCAP file")
+        if head == b"\x89MCAP0\r\n":
+            good = 8
         fh.seek(0)
-        reader = NonSeekingReader(fh)
+        # emit_chunks: chunks are decoded here, all or none, with their CRC checked; a
+        # record longer than the file is a cut one, not a reason to allocate gigabytes
+        reader = StreamReader(fh, emit_chunks=True, record_size_limit=max(size, 1))
         try:
-            for schema, channel, message in reader.iter_messages():
-                log.raw.append((channel.topic, message.log_time, message.data))
-                log.messages.setdefault(channel.topic, []).append(
-                    (message.log_time, json.loads(message.data)))
-        except Exception:
-            log.truncated = True  # cut short: keep everything up to the last whole chunk
-    try:
-        with open(p, "rb") as fh:
-            from mcap.reader import make_reader
-            r = make_reader(fh)
-            for md in r.iter_metadata():
-                log.metadata[md.name] = dict(md.metadata)
-            for att in r.iter_attachments():
-                log.attachments[att.name] = att.data
-    except Exception:
-        log.truncated = True
+            for rec in reader.records:
+                if isinstance(rec, Chunk):
+                    take(_chunk_records(rec))
+                elif isinstance(rec, (Channel, Message)):
+                    take([rec])
+                elif isinstance(rec, Metadata):
+                    log.metadata[rec.name] = dict(rec.metadata)
+                elif isinstance(rec, Attachment):
+                    log.attachments[rec.name] = rec.data
+                elif isinstance(rec, DataEnd):
+                    data_end = True
+                elif isinstance(rec, Footer):
+                    footer = True
+                good = fh.tell()
+            good = fh.tell()
+        except Exception as exc:  # noqa: BLE001 - any failure ends the readable prefix
+            fh.seek(good)
+            rest = fh.read(9)
+            length = int.from_bytes(rest[1:9], "little") if len(rest) == 9 else None
+            try:
+                name = Opcode(rest[0]).name.lower().replace("_", " ") if rest else ""
+            except ValueError:
+                name = f"unknown (opcode 0x{rest[0]:02x})"
+            name = ("an " if name[:1] in "aeiou" else "a ") + name
+            if footer:
+                reason = "cut in the closing magic (all records read)"
+            elif good == size:
+                reason = "cut between records" + (" in the summary section (all data read)" if data_end
+                                                  else " (no summary section)")
+            elif good < 8:
+                reason = "cut in the opening magic"
+            elif length is None or good + 9 + length > size:
+                reason = f"cut inside {name} record at byte {good}"
+            else:
+                why = str(exc) if isinstance(exc, _Corrupt) else f"{type(exc).__name__}: {exc}"
+                reason = f"unreadable: {name} record at byte {good} ({why})"
+            if data_end and not footer and good != size:
+                reason += "; all data read"
+            log.truncated = True
+    for msgs in log.messages.values():
+        msgs.sort(key=lambda tm: tm[0])   # stable: equal times keep file order
+    log.recovered = (f"read {good} of {size} bytes ({n_messages} messages); "
+                     + (reason if log.truncated else "complete"))
     return log
 
 
@@ -117,7 +251,7 @@ def summarize(log: Log) -> dict:
     first = rows[0]["cost"] if rows and rows[0].get("cost") is not None else float("nan")
     best = min(accepted) if accepted else float("nan")
     conv = next((r.get("reason") for _, r in log.topic("/trial/summary") if r.get("done")), "")
-    return {"file": str(log.path), "truncated": log.truncated, "trials": rows,
+    return {"file": str(log.path), "truncated": log.truncated, "recovered": log.recovered, "trials": rows,
             "accepted": len(accepted), "first_cost": first, "best_cost": best,
             "reduction_pct": (1 - best / first) * 100 if first == first and best == best else float("nan"),
             "stopped": conv or "not finished", "events": events,
@@ -131,7 +265,8 @@ def summarize(log: Log) -> dict:
 
 def print_summary(s: dict) -> None:
     print(f"{s['file']}: {s['method']}, {len(s['trials'])} trials ({s['accepted']} accepted)"
-          + ("  [file was cut short: read up to its last complete chunk]" if s["truncated"] else ""))
+          + (f"  [file was cut short: {s.get('recovered') or 'read up to its last complete chunk'}]"
+             if s["truncated"] else ""))
     print(f"{'trial':>5} {'cost':>11} {'true cost':>11} {'alpha':>8} {'accepted':>8} {'sweep ms':>9} "
           f"{'steps':>6} {'misses':>6}")
     for r in s["trials"]:
@@ -167,12 +302,15 @@ def plot_session(log: Log, out_dir: str | Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    trials = [t for t in log.trials() if t["complete"]]
+    cut = f" (the file was cut short: {log.recovered})" if log.truncated else ""
+    if not trials:
+        raise UserError(f"{log.path}: no complete trial to plot{cut}")
+    if "config" not in log.metadata:
+        raise UserError(f"{log.path}: no session configuration in the log, nothing to plot{cut}")
+    cfg, prob = _arm_problem(log)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    cfg, prob = _arm_problem(log)
-    trials = [t for t in log.trials() if t["complete"]]
-    if not trials:
-        raise UserError(f"{log.path}: no completed trial to plot")
     paths = []
     truth: dict[int, np.ndarray] = {}
     for _, m in log.topic("/plant/truth"):
@@ -218,7 +356,8 @@ def plot_session(log: Log, out_dir: str | Path) -> list[Path]:
         ax.set_xlabel("t [s]")
         ax.set_ylabel(f"u{i + 1} [N m]")
         ax.set_title(f"({'def'[i]}) motor torque {i + 1}")
-    fig.suptitle(f"{log.path.name}: {len(trials)} trials, final cost {final['summary']['cost']:.4g}")
+    fig.suptitle(f"{log.path.name}: {len(trials)} trials, final cost {final['summary']['cost']:.4g}"
+                 + (" (file cut short: the complete trials)" if log.truncated else ""))
     fig.tight_layout()
     p = out / "session.png"
     fig.savefig(p, dpi=110)
@@ -252,7 +391,7 @@ def compare(paths: list[str], plot: str | None = None) -> list[dict]:
                      "best_true": min((r["cost_true"] for r in s["trials"] if r.get("accepted")
                                        and r.get("cost_true") is not None), default=float("nan"))})
         trials = [t for t in log.trials() if t["complete"]]
-        if trials:
+        if trials and "config" in log.metadata:
             finals.append((p, s["method"], min(trials, key=lambda t: t["summary"]["cost"]), log))
     ref = next((r["best"] for r in rows if r["method"] == "ff"), None)
     print(f"{'file':<40} {'method':>7} {'trials':>6} {'first':>10} {'best':>10} {'best (true)':>11}"
@@ -261,7 +400,10 @@ def compare(paths: list[str], plot: str | None = None) -> list[dict]:
         pct = f"  {r['best'] / ref * 100:7.2f}" if ref else ""
         print(f"{Path(r['file']).name:<40} {r['method']:>7} {r['trials']:>6} {r['first']:10.5g} "
               f"{r['best']:10.5g} {r['best_true']:11.5g}{pct}")
+    if plot and not finals:
+        raise UserError(f"--plot {plot}: no complete trial in {', '.join(map(str, paths))} to plot")
     if plot and finals:
+        Path(plot).parent.mkdir(parents=True, exist_ok=True)   # a missing folder is made
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
@@ -296,12 +438,14 @@ def export(path: str, fmt: str, out: str | None = None) -> Path:
     if not frames:
         raise UserError(f"{path}: no CAN frames in this log")
     dest = Path(out) if out else Path(path).with_suffix(f".{fmt}")
+    dest.parent.mkdir(parents=True, exist_ok=True)   # a missing folder is made, not refused
     writer = writers[fmt](str(dest))
     try:
         for t, f in sorted(frames, key=lambda tf: tf[0]):
             writer.on_message_received(can.Message(
                 timestamp=t / 1e9, arbitration_id=f["id"], is_extended_id=f["extended"],
-                dlc=f["dlc"], data=bytes(f["data"]), is_error_frame=f["error"], is_rx=f["dir"] == "rx",
+                dlc=f["dlc"], data=bytes(f["data"]), is_error_frame=f["error"],
+                is_remote_frame=f.get("remote", False), is_rx=f["dir"] == "rx",
                 channel=0))
     finally:
         writer.stop()

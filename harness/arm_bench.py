@@ -5,12 +5,13 @@ its default "hardware" parameters, using the controller's inexact NOMINAL model:
 from u = 0; FF, FB and RTI-MPC from Algorithm 1's model optimum; and the ideal optimum,
 Algorithm 1 with the exact model (the FMU's own parameters, TRUE) applied open loop.
 Costs are the ground-truth costs of the plant's trajectory (the FMU's own states, which
-the controller never sees), normalised as in Fig. 4(j): FF = 100 %. Each sensing mode
-(ideal state, 12-bit encoders with the alpha-beta velocity estimator) is one column.
+the controller never sees), normalised as in Fig. 4(j): FF = 100 %, and as % of the
+u = 0 trial (HIL-OC's trial 0). Each sensing mode (ideal state, 12-bit encoders with the
+alpha-beta velocity estimator) is one column. "unstable" is controller.metrics.diverged
+on the best trial's true states; RTI's per-instant phase times go to the JSON.
 """
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -19,59 +20,156 @@ from harness.config import Config
 from harness.session import Session
 
 
-def _run(cfg: Config, label: str, progress: Progress):
-    res = Session(cfg, out=lambda *_: None).run()
-    progress.step(label)
+class _KeepMethod(Session):
+    """A session that keeps its method (RTI's phase times are on its last policy)."""
+
+    method = None
+
+    def _one_trial(self, method, *args, **kwargs):
+        self.method = method
+        return super()._one_trial(method, *args, **kwargs)
+
+
+def _truth_states(log, trial: int):
+    """The FMU's states (N+1, 6) of one trial from the log, or None."""
+    import numpy as np
+
+    rows = {m["j"]: list(m["q"]) + list(m["qd"]) for _, m in log.topic("/plant/truth") if m["trial"] == trial}
+    return np.array([rows[j] for j in sorted(rows)], float) if rows else None
+
+
+def _phase_stats(policy) -> dict | None:
+    """p50/p99/max/mean in ms of each RTI phase, and what the feedback QPs needed."""
+    import numpy as np
+    from collections import Counter
+
+    times = getattr(policy, "phase_times", None)
+    if times is None:
+        return None
+    out = {}
+    for phase, t in times.items():
+        ms = np.asarray(t, float) * 1e3
+        out[phase] = ({"p50_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
+                       "max_ms": float(ms.max()), "mean_ms": float(ms.mean()), "n": len(ms)} if len(ms) else {"n": 0})
+    out["feedback_qp"] = dict(Counter(policy.qp_methods))
+    out.update(every=policy.every, horizon=policy.horizon, between=policy.between, failures=policy.failures)
+    return out
+
+
+def _run(cfg: Config) -> dict:
+    from controller.metrics import diverged, growth
+
+    session = _KeepMethod(cfg, out=lambda *_: None)
+    res = session.run()
     from harness.analyze import open_log
     log = open_log(res.path)
     rows = [t["summary"] for t in log.trials() if t["summary"]]
     accepted = [r for r in rows if r["accepted"]]
     best = min(accepted, key=lambda r: r["cost"])
-    return {"log": str(res.path), "cost": best["cost"], "cost_true": best["cost_true"],
-            "trials": len(rows), "per_trial": [(r["cost"], r["cost_true"], r["accepted"], r["alpha"]) for r in rows]}
+    out = {"log": str(res.path), "cost": best["cost"], "cost_true": best["cost_true"],
+           "trials": len(rows), "per_trial": [(r["cost"], r["cost_true"], r["accepted"], r["alpha"]) for r in rows]}
+    X = _truth_states(log, best["trial"])
+    out["growth"] = growth(X) if X is not None else float("nan")
+    out["unstable"] = bool(X is not None and diverged(X))
+    phases = _phase_stats(getattr(session.method, "policy", None))
+    if phases:
+        out["rti_phases"] = phases
+    return out
 
 
-def run(out: Path, trials: int, sensings: list[str], rti: bool, base: Config | None = None) -> dict:
+# The HIL-OC columns: the paper's rule (with the arm's h_floor/coupling/alpha0 of [method]),
+# the trust-region step, and the trust-region step with the model learned between trials.
+HILOC_VARIANTS = {
+    "HIL-OC (paper)": {"alpha_policy": "paper", "learning": "off"},
+    "HIL-OC": {"alpha_policy": "trust", "learning": "off", "mu0": 0.3, "stop_margin": 0.5},
+    "HIL-OC + learning": {"alpha_policy": "trust", "learning": "on", "mu0": 0.3, "stop_margin": 0.5},
+}
+
+
+def _slug(label: str) -> str:
+    return "".join(c if c.isalnum() else "-" for c in label.lower().replace("+", "plus")).strip("-").replace("--", "-")
+
+
+def trial_stats(per_trial: list, u0: float) -> dict:
+    """From (cost, cost_true, accepted, alpha) per trial: trials (initial included) until the
+    reference's true cost is 90 % below the u = 0 trial's, and the worst trial's true cost
+    over its reference's (the last accepted trial before it)."""
+    ref, t90, worst = None, None, 0.0
+    for i, (_, ct, acc, _) in enumerate(per_trial):
+        if ref is not None and ref > 0:
+            worst = max(worst, ct / ref)
+        if acc:
+            ref = ct
+        if t90 is None and ref is not None and ref <= 0.1 * u0:
+            t90 = i + 1
+    return {"trials_to_90pct": t90, "worst_over_reference": worst}
+
+
+def run(out: Path, trials: int, sensings: list[str], rti: bool, base: Config | None = None,
+        workers: int = 1, scheduler: str | None = None) -> dict:
     base = base or Config()
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    methods = [("HIL-OC", {"method": {"name": "hiloc", "max_trials": trials}}),
-               ("FF", {"method": {"name": "ff"}}),
+    methods = [(label, {"method": {"name": "hiloc", "max_trials": trials, **over}})
+               for label, over in HILOC_VARIANTS.items()]
+    methods += [("FF", {"method": {"name": "ff"}}),
                ("FB", {"method": {"name": "fb"}})]
     if rti:
         methods.append(("RTI", {"method": {"name": "rti"}}))
     methods.append(("ideal", {"method": {"name": "ff"}, "model": {"preset": "TRUE"}}))
     progress = Progress(len(methods) * len(sensings), "bench arm")
     result = {"trials": trials, "columns": {}}
+    jobs = []   # (sensing, label, config): all sessions at once on the campaign engine
     for sensing in sensings:
-        col = {}
         for label, over in methods:
             sec = {k: dict(v) for k, v in over.items()}
             sec.setdefault("wire", {})["sensing"] = sensing
-            sec["output"] = {"dir": str(out), "name": f"{stamp}-{label.lower()}-{sensing}"}
+            sec["output"] = {"dir": str(out), "name": f"{stamp}-{_slug(label)}-{sensing}"}
             sec["output"]["dir"] = str(out)
-            cfg = base.with_overrides(**sec)
-            col[label] = _run(cfg, f"{label} ({sensing})", progress)
+            jobs.append((sensing, label, base.with_overrides(**sec)))
+    from harness.campaign import map_sessions
+    runs = map_sessions(_run, [c for _, _, c in jobs], workers=workers, scheduler=scheduler,
+                        on_result=lambda i, _: progress.step(f"{jobs[i][1]} ({jobs[i][0]})"))
+    for sensing in sensings:
+        col = {label: r for (s, label, _), r in zip(jobs, runs) if s == sensing}
         ff = col["FF"]["cost_true"]
-        for v in col.values():
+        u0 = col["HIL-OC"]["per_trial"][0][1] if "HIL-OC" in col else float("nan")  # u = 0, true
+        result.setdefault("u0_cost_true", {})[sensing] = u0
+        for label, v in col.items():
             v["pct_of_ff"] = v["cost_true"] / ff * 100
+            v["pct_of_u0"] = v["cost_true"] / u0 * 100
+            if label in HILOC_VARIANTS:
+                v.update(trial_stats(v["per_trial"], u0))
         result["columns"][sensing] = col
     return result
 
 
 def print_table(result: dict) -> None:
     cols = list(result["columns"])
-    print("ground-truth cost of the best accepted trial, % of FF (cost)")
-    print(f"{'method':<8}" + "".join(f"{c:>28}" for c in cols))
+    print("ground-truth cost of the best accepted trial: % of FF, % of the u = 0 trial (cost); "
+          "unstable = max_k |x_k| > 10 |x_0|")
+    print(f"{'method':<18}" + "".join(f"{c:>40}" for c in cols))
     for label in result["columns"][cols[0]]:
         cells = []
         for c in cols:
             v = result["columns"][c][label]
-            cells.append(f"{v['pct_of_ff']:9.3g} % ({v['cost_true']:.4g})")
-        print(f"{label:<8}" + "".join(f"{x:>28}" for x in cells))
+            flag = " unstable" if v.get("unstable") else ""
+            cells.append(f"{v['pct_of_ff']:8.3g} % FF {v.get('pct_of_u0', float('nan')):8.3g} % u0 "
+                         f"({v['cost_true']:.4g}){flag}")
+        print(f"{label:<18}" + "".join(f"{x:>40}" for x in cells))
     for c in cols:
-        h = result["columns"][c]["HIL-OC"]
-        seq = " ".join(f"{ct:.3g}{'' if acc else 'x'}" for _, ct, acc, _ in h["per_trial"])
-        print(f"HIL-OC per trial ({c}, true cost, x = rejected): {seq}")
+        ph = result["columns"][c].get("RTI", {}).get("rti_phases")
+        if ph:
+            f = lambda p: (f"p50 {ph[p]['p50_ms']:.3g} ms p99 {ph[p]['p99_ms']:.3g} ms max {ph[p]['max_ms']:.3g} ms"
+                           if ph[p].get("n") else "-")
+            print(f"RTI ({c}, every {ph['every']} steps, horizon {ph['horizon']} steps): feedback {f('feedback')}; "
+                  f"preparation {f('preparation')}; feedback QPs {ph['feedback_qp']}, failures {ph['failures']}")
+    for c in cols:
+        for label in (k for k in result["columns"][c] if k in HILOC_VARIANTS):
+            h = result["columns"][c][label]
+            seq = " ".join(f"{ct:.3g}{'' if acc else 'x'}" for _, ct, acc, _ in h["per_trial"])
+            print(f"{label} ({c}): 90 % below u = 0 after {h.get('trials_to_90pct') or '-'} trials, worst "
+                  f"trial {h.get('worst_over_reference', float('nan')):.2f} x its reference; "
+                  f"per trial (true cost, x = rejected): {seq}")
 
 
 def plot(result: dict, path: str) -> None:
@@ -94,7 +192,7 @@ def plot(result: dict, path: str) -> None:
     axes[0].legend()
     for c in cols:
         h = result["columns"][c]["HIL-OC"]["per_trial"]
-        line, = axes[1].semilogy([r[1] for r in h], "o-", mfc="none", label=f"HIL-OC ({c})")
+        line, = axes[1].semilogy(_reference_costs(h), "o-", mfc="none", label=f"HIL-OC ({c})")
         axes[1].axhline(result["columns"][c]["FB"]["cost_true"], ls="--", lw=1, color=line.get_color(),
                         label=f"FB ({c})")
     axes[1].set_xlabel("trial")
@@ -106,6 +204,53 @@ def plot(result: dict, path: str) -> None:
     plt.close(fig)
 
 
+def _reference_costs(per_trial: list) -> list[float]:
+    """The true cost of the reference (last accepted trial) after each trial."""
+    out, ref = [], float("nan")
+    for _, ct, acc, _ in per_trial:
+        ref = ct if acc else ref
+        out.append(ref)
+    return out
+
+
+def plot_trials(result: dict, path: str) -> None:
+    """Cost against trial: the HIL-OC variants per sensing column (the reference's true cost
+    as a line, every trial's as dots), FB and the exact-model optimum for scale."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = list(result["columns"])
+    fig, axes = plt.subplots(1, len(cols), figsize=(6.5 * len(cols), 4.5), squeeze=False, sharey=True)
+    colors = {"HIL-OC (paper)": "tab:gray", "HIL-OC": "tab:blue", "HIL-OC + learning": "tab:red"}
+    for ax, c in zip(axes[0], cols):
+        col = result["columns"][c]
+        for label in (k for k in col if k in HILOC_VARIANTS):
+            h = col[label]["per_trial"]
+            color = colors.get(label)
+            ax.semilogy(_reference_costs(h), "-", color=color, label=label)
+            ax.semilogy([r[1] for r in h], ".", color=color, ms=4)
+        for label, ls in (("FB", "--"), ("ideal", ":")):
+            if label in col:
+                ax.axhline(col[label]["cost_true"], ls=ls, lw=1, color="k", label=label)
+        u0 = result.get("u0_cost_true", {}).get(c)
+        if u0:
+            ax.axhline(0.1 * u0, ls="-.", lw=0.8, color="tab:green", label="90 % below u = 0")
+        ax.set_title(f"arm, {c} sensing: true cost per trial")
+        ax.set_xlabel("trial")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].set_ylabel("cost (ground truth); dots: every trial")
+    axes[0][-1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def trials_plot_path(path: str) -> str:
+    p = Path(path)
+    return str(p.with_name(p.stem + "_trials" + (p.suffix or ".png")))
+
+
 def cmd(args) -> int:
     from harness.config import load_config
     from plants.errors import UserError
@@ -114,15 +259,19 @@ def cmd(args) -> int:
     for s in sensings:
         if s not in ("ideal", "encoders"):
             raise UserError(f"--sensing {args.columns!r}: expected a list of ideal, encoders")
+    from harness.commands import output_file, prepare_outputs, report_stream, write_json
+
+    prepare_outputs(args.json, args.plot)   # before minutes of sessions, not after
     base = load_config(args)
     out = Path(args.out)
-    result = run(out, args.trials, sensings, not args.no_rti, base)
-    print_table(result)
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(result, fh, indent=1)
-        print(f"wrote {args.json}")
-    if args.plot:
-        plot(result, args.plot)
-        print(f"wrote {args.plot}")
+    from harness.campaign import workers_of
+    result = run(out, args.trials, sensings, not args.no_rti, base, workers_of(args), getattr(args, "scheduler", None))
+    with report_stream(args.json) as stdout:
+        print_table(result)
+        if args.json:
+            write_json(args.json, result, stdout)
+        if args.plot:
+            plot(result, str(output_file(args.plot)))
+            plot_trials(result, trials_plot_path(str(output_file(args.plot))))
+            print(f"wrote {args.plot} and {trials_plot_path(args.plot)}")
     return 0

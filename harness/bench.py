@@ -7,11 +7,8 @@
 """
 from __future__ import annotations
 
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
-import json
 import math
-import os
 import sys
 import time
 
@@ -61,22 +58,31 @@ class LQRSetup:
     mpc_horizons: tuple[int, ...] = (20, 1)
 
     def build(self):
-        from controller.problem import LQRProblem
+        """(family, the problem discretised with the TRUE system): for I_opt and for the
+        evaluation of trials only, never for a controller (see `controller`)."""
         from plants.lti import LTIFamily
 
         fam = LTIFamily.make(n=self.n, eig_range=self.eig_range, seed=self.seed)
-        x0 = np.linspace(-1.0, 1.0, self.n)
+        return fam, self.problem(fam.true)
+
+    def problem(self, system):
+        """The cLQR with its cost discretised with `system` (ZOH, exact)."""
+        from controller.problem import LQRProblem
+
         eye = np.eye(self.n)
-        prob = LQRProblem.make(fam.true, eye, eye, x0, -1.0, 1.0, self.dt, self.N)
-        return fam, prob
+        return LQRProblem.make(system, eye, eye, np.linspace(-1.0, 1.0, self.n), -1.0, 1.0,
+                               self.dt, self.N)
+
+    def controller(self, model_system):
+        """What a controller may know: its model alone (its problem's cost is discretised
+        with the model too), as (problem, discrete model)."""
+        from controller.problem import LinearModel
+
+        return self.problem(model_system), LinearModel.from_system(model_system, self.dt)
 
 
-UNSTABLE_FACTOR = 1e3  # a closed loop whose cost exceeds 1000 I_opt has diverged
-
-
-def diverged(X: np.ndarray) -> bool:
-    """The closed loop ends farther from the origin than it started (the regulator failed)."""
-    return not np.all(np.isfinite(X)) or np.linalg.norm(X[-1]) > np.linalg.norm(X[0])
+# "unstable" is controller.metrics.diverged, for every method of both benches alike
+from controller.metrics import DIVERGENCE_FACTOR, diverged, growth  # noqa: E402
 
 
 def lqr_optimum(setup: LQRSetup) -> dict:
@@ -87,53 +93,69 @@ def lqr_optimum(setup: LQRSetup) -> dict:
     return {"I_opt": I_opt, "kkt_residual": kkt}
 
 
+def hiloc_variants(setup: LQRSetup, prob, model):
+    """(name, settings, learner) of the HIL-OC columns: the paper's rule per QP Hessian, the
+    trust-region step, and the trust-region step with the model re-identified per trial
+    (its problem rebuilt with the learned system: the cost is discretised with the model)."""
+    from controller.hiloc import HILOCSettings
+    from controller.learning import LinearLearner
+
+    out = []
+    for hessian in setup.hessians:
+        name = "HIL-OC (paper)" if hessian == setup.hessians[0] else f"HIL-OC (paper, {hessian})"
+        out.append((name, HILOCSettings(hessian=hessian, alpha0=setup.alpha0,
+                                        max_trials=setup.max_trials), None))
+    trust = HILOCSettings(alpha_policy="trust", learning="off", max_trials=setup.max_trials)
+    out.append(("HIL-OC", trust, None))
+    out.append(("HIL-OC + learning", trust, LinearLearner(prob, model, rebuild=setup.controller)))
+    return out
+
+
 def lqr_point(args: tuple[LQRSetup, float, float]) -> dict:
-    """Every method at one s; eps in % of I_opt."""
+    """Every method at one s; eps in % of I_opt. The methods see only the model's problem;
+    each trial is evaluated with the true one (`truth`)."""
     from controller.baselines import FB, FF, LinearMPC, algorithm1
-    from controller.hiloc import HILOC, HILOCSettings
-    from controller.problem import LinearModel
+    from controller.hiloc import HILOC
     from harness.inprocess import LTIPlant, run_method
 
     setup, s, I_opt = args
-    fam, prob = setup.build()
-    model = LinearModel.from_system(fam.model(s), prob.dt)
+    fam, truth = setup.build()
+    prob, model = setup.controller(fam.model(s))
     plant = LTIPlant(fam.true, prob.dt, prob.x0)
     out: dict = {"s": s, "methods": {}}
 
     def record(name, trial, **extra):
-        X, _, outcome = trial
-        cost = outcome.cost
+        X, U, _ = trial
+        cost = truth.cost(X, U) if np.all(np.isfinite(X)) else math.inf
         eps = (cost - I_opt) / I_opt * 100 if math.isfinite(cost) else math.inf
-        unstable = not math.isfinite(cost) or cost > UNSTABLE_FACTOR * I_opt or diverged(X)
-        out["methods"][name] = {"eps_pct": eps, "cost": cost,
-                                "status": "unstable" if unstable else "ok", **extra}
+        out["methods"][name] = {"eps_pct": eps, "cost": cost, "growth": growth(X),
+                                "status": "unstable" if diverged(X) else "ok", **extra}
 
     sol = algorithm1(prob, model, hessian=setup.hessians[0])
-    out["algorithm1"] = {"iterations": sol.iterations, "status": sol.status, "recoveries": sol.recoveries}
+    out["algorithm1"] = {"converged": sol.converged, "iterations": sol.iterations,
+                         "residual": sol.residual, "status": sol.status, "recoveries": sol.recoveries}
     for method in (FF(prob, sol), FB(prob, sol)):
         record(method.name, run_method(method, plant, prob)[-1])
     for horizon in setup.mpc_horizons:
         method = LinearMPC(prob, model.Ad, model.Bd, horizon)
         record(method.name, run_method(method, plant, prob)[-1])
-    for hessian in setup.hessians:
-        h = HILOC(prob, model, settings=HILOCSettings(hessian=hessian, alpha0=setup.alpha0,
-                                                       max_trials=setup.max_trials))
+    for name, settings, learner in hiloc_variants(setup, prob, model):
+        h = HILOC(prob, model, settings=settings, learner=learner)
         trials = run_method(h, plant, prob)
-        costs = [o.cost for _, _, o in trials]
+        costs = [truth.cost(X, U) for X, U, _ in trials]
 
         def first_within(tol):
-            best = math.inf
-            for o in (o for _, _, o in trials):
-                best = min(best, o.cost) if o.accepted else best
-                if best <= I_opt * (1 + tol):
+            ref = math.inf    # true cost of the method's reference: its last accepted trial
+            for c, (_, _, o) in zip(costs, trials):
+                ref = c if o.accepted else ref
+                if ref <= I_opt * (1 + tol):
                     return o.trial + 1  # trials run, the initial one included
             return None
 
-        name = "HIL-OC" if hessian == setup.hessians[0] else f"HIL-OC ({hessian})"
-        best = min((t for t in trials if t[2].accepted), key=lambda t: t[2].cost)
+        best = [t for t in trials if t[2].accepted][-1]   # the reference it ends with
         record(name, best, trials=len(trials), accepted=sum(o.accepted for _, _, o in trials),
                trials_to_0_5pct=first_within(5e-3), trials_to_0_05pct=first_within(5e-4),
-               reason=h.reason, costs=costs)
+               reason=h.reason, costs=costs, accepted_per_trial=[o.accepted for _, _, o in trials])
     return out
 
 
@@ -149,20 +171,15 @@ def parse_floats(text: str, name: str, count: int | None = None) -> list[float]:
     return vals
 
 
-def run_lqr_bench(setup: LQRSetup, s_values: list[float], jobs: int) -> dict:
+def run_lqr_bench(setup: LQRSetup, s_values: list[float], jobs: int, scheduler: str | None = None) -> dict:
+    from harness.campaign import engine_map
+
     opt = lqr_optimum(setup)
     progress = Progress(len(s_values), "bench lqr")
-    points = []
     args = [(setup, s, opt["I_opt"]) for s in s_values]
-    if jobs > 1:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            for p in pool.map(lqr_point, args):
-                points.append(p)
-                progress.step(f"s={p['s']:.3f}")
-    else:
-        for a in args:
-            points.append(lqr_point(a))
-            progress.step(f"s={a[1]:.3f}")
+    # on the campaign engine (Dask); one worker and no scheduler: in this process
+    points = engine_map(lqr_point, args, workers=jobs, scheduler=scheduler,
+                        on_result=lambda i, p: progress.step(f"s={p['s']:.3f}"))
     return {"setup": {k: getattr(setup, k) for k in setup.__dataclass_fields__}, **opt, "points": points}
 
 
@@ -172,8 +189,14 @@ def _fmt_eps(m: dict) -> str:
     return f"{m['eps_pct']:.3g}"
 
 
+def _fmt_alg1(a: dict) -> str:
+    """Algorithm 1's convergence: yes/NO, iterations, projected-gradient residual."""
+    return f"{'yes' if a['converged'] else 'NO'} {a['iterations']} {a['residual']:.0e}"
+
+
 def print_lqr_table(result: dict, rows: list[float] | None = None) -> None:
-    points = result["points"]
+    every = result["points"]
+    points = every
     if rows is not None:
         chosen = []
         for r in rows:
@@ -185,17 +208,26 @@ def print_lqr_table(result: dict, rows: list[float] | None = None) -> None:
     print(f"I_opt = {result['I_opt']:.10g}   KKT residual of the direct solution = {result['kkt_residual']:.2e}")
     print("cost error eps = (I - I_opt) / I_opt in %; HIL-OC: trials run / accepted, and trials "
           "until within 0.5 % and 0.05 %")
-    head = f"{'s':>6} " + " ".join(f"{n:>16}" for n in names)
+    print(f"unstable: max_k |x_k| > {DIVERGENCE_FACTOR:g} |x_0| or not finite; Alg. 1 (FF and FB start "
+          "there): converged, iterations, projected-gradient residual")
+    width = {n: max(16, len(n)) for n in names}
+    head = f"{'s':>6} {'Alg. 1':>14} " + " ".join(f"{n:>{width[n]}}" for n in names)
     print(head)
     for p in points:
-        cells = []
+        cells = [f"{_fmt_alg1(p['algorithm1']):>14}"]
         for n in names:
             m = p["methods"][n]
             cell = _fmt_eps(m)
             if "trials" in m:
                 cell += f" {m['trials']}/{m['accepted']}"
-            cells.append(f"{cell:>16}")
+            cells.append(f"{cell:>{width[n]}}")
         print(f"{p['s']:6.3f} " + " ".join(cells))
+    bad = [p["s"] for p in every if not p["algorithm1"]["converged"]]
+    print(f"Algorithm 1 converged at {len(every) - len(bad)} of {len(every)} s values, "
+          f"iterations {min(p['algorithm1']['iterations'] for p in every)}-"
+          f"{max(p['algorithm1']['iterations'] for p in every)}, residual at most "
+          f"{max(p['algorithm1']['residual'] for p in every):.1e}"
+          + (f"; NOT converged at s = {', '.join(f'{v:.3g}' for v in bad)}" if bad else ""))
     hil = [n for n in names if n.startswith("HIL-OC")]
     for n in hil:
         t05 = [p["methods"][n]["trials_to_0_5pct"] for p in points]
@@ -212,7 +244,9 @@ def plot_lqr(result: dict, path: str) -> None:
     points = result["points"]
     s = [p["s"] for p in points]
     style = {"FF": ("r*", "FF (Algorithm 1, open loop)"), "FB": ("b^", "FB (Algorithm 1 + feedback)"),
-             "MPC(20)": ("gs", "MPC (n_t = 20)"), "HIL-OC": ("ko", "HIL-OC (Algorithm 2)")}
+             "MPC(20)": ("gs", "MPC (n_t = 20)"), "HIL-OC (paper)": ("ko", "HIL-OC (Algorithm 2)"),
+             "HIL-OC": ("kd", "HIL-OC (trust region, Riccati sweep)"),
+             "HIL-OC + learning": ("m.", "HIL-OC + model learning")}
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for name in points[0]["methods"]:
         ms = [p["methods"][name] for p in points]
@@ -226,6 +260,46 @@ def plot_lqr(result: dict, path: str) -> None:
     ax.set_title(f"cLQR n = m = {result['setup']['n']}: cost error against the exact optimum")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_lqr_trials(result: dict, path: str, s_show=(0.1, 0.3, 0.5)) -> None:
+    """Cost error of the reference (last accepted trial) against trial, per HIL-OC variant,
+    at a few model errors s."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    points = result["points"]
+    shown = []
+    for s in s_show:
+        p = min(points, key=lambda p: abs(p["s"] - s))
+        if p not in shown:
+            shown.append(p)
+    I_opt = result["I_opt"]
+    fig, axes = plt.subplots(1, len(shown), figsize=(4.6 * len(shown), 4.2), squeeze=False, sharey=True)
+    colors = {"HIL-OC (paper)": "k", "HIL-OC (paper, literal)": "tab:gray", "HIL-OC": "tab:blue",
+              "HIL-OC + learning": "tab:red"}
+    for ax, p in zip(axes[0], shown):
+        for name, m in p["methods"].items():
+            if "costs" not in m:
+                continue
+            ref, eps = math.inf, []
+            for c, acc in zip(m["costs"], m.get("accepted_per_trial", [True] * len(m["costs"]))):
+                ref = c if acc else ref
+                eps.append(max((ref - I_opt) / I_opt * 100, 1e-10))
+            ax.semilogy(range(len(eps)), eps, "-", color=colors.get(name), label=name)
+        for tol in (0.5, 0.05):
+            ax.axhline(tol, ls=":", lw=0.8, color="tab:green")
+        ax.set_title(f"s = {p['s']:.2f}")
+        ax.set_xlabel("trial")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].set_ylabel("cost error of the reference [%]")
+    axes[0][-1].legend(fontsize=8)
+    fig.suptitle(f"cLQR n = {result['setup']['n']}, eigenvalues {tuple(result['setup']['eig_range'])}: "
+                 "HIL-OC per trial (dotted: 0.5 % and 0.05 %)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -248,17 +322,21 @@ def cmd_bench_lqr(args) -> int:
     hessians = LQRSetup.hessians if args.hessian == "both" else (args.hessian,)
     setup = LQRSetup(n=args.n, eig_range=tuple(lo_hi), seed=args.seed, max_trials=args.max_trials,
                      alpha0=args.alpha0, hessians=hessians)
-    jobs = args.jobs or os.cpu_count() or 1
-    result = run_lqr_bench(setup, s_values, jobs)
+    from harness.commands import output_file, prepare_outputs, report_stream, write_json
+
+    prepare_outputs(args.json, args.plot)   # before minutes of work, not after
+    from harness.campaign import workers_of
+    result = run_lqr_bench(setup, s_values, workers_of(args), getattr(args, "scheduler", None))
     rows = None if len(s_values) <= 12 else [0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5]
-    print_lqr_table(result, rows)
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(result, fh, indent=1, default=float)
-        print(f"wrote {args.json}")
-    if args.plot:
-        plot_lqr(result, args.plot)
-        print(f"wrote {args.plot}")
+    with report_stream(args.json) as stdout:
+        print_lqr_table(result, rows)
+        if args.json:
+            write_json(args.json, result, stdout, default=float)
+        if args.plot:
+            from harness.arm_bench import trials_plot_path
+            plot_lqr(result, str(output_file(args.plot)))
+            plot_lqr_trials(result, trials_plot_path(str(output_file(args.plot))))
+            print(f"wrote {args.plot} and {trials_plot_path(args.plot)}")
     return 0
 
 
@@ -332,17 +410,19 @@ PAPER_US = {"online_step_m3": 30.0, "online_step_m20": 200.0,
 
 
 def cmd_bench_timing(args) -> int:
+    from harness.commands import prepare_outputs, report_stream, write_json
+
+    prepare_outputs(args.json)
     res = timing(args.repeats)
-    print(f"{'what':<20} {'median':>11} {'p99':>11} {'target':>9} {'paper':>9}")
-    for k, v in res.items():
-        tgt = TARGETS_US.get(k)
-        pap = PAPER_US.get(k)
-        unit = 1e3 if "sweep" in k else 1.0
-        u = "ms" if "sweep" in k else "us"
-        f = lambda x: "-" if x is None else f"{x / unit:.3g} {u}"
-        print(f"{k:<20} {v['median_us'] / unit:>8.3g} {u} {v['p99_us'] / unit:>8.3g} {u} {f(tgt):>9} {f(pap):>9}")
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump({"results": res, "targets_us": TARGETS_US, "paper_us": PAPER_US}, fh, indent=1)
-        print(f"wrote {args.json}")
+    with report_stream(args.json) as stdout:
+        print(f"{'what':<20} {'median':>11} {'p99':>11} {'target':>9} {'paper':>9}")
+        for k, v in res.items():
+            tgt = TARGETS_US.get(k)
+            pap = PAPER_US.get(k)
+            unit = 1e3 if "sweep" in k else 1.0
+            u = "ms" if "sweep" in k else "us"
+            f = lambda x: "-" if x is None else f"{x / unit:.3g} {u}"
+            print(f"{k:<20} {v['median_us'] / unit:>8.3g} {u} {v['p99_us'] / unit:>8.3g} {u} {f(tgt):>9} {f(pap):>9}")
+        if args.json:
+            write_json(args.json, {"results": res, "targets_us": TARGETS_US, "paper_us": PAPER_US}, stdout)
     return 0

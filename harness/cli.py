@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import sys
 
 from plants.errors import run_command
@@ -27,6 +28,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="hil",
         description="Hardware-in-the-loop iterative optimal control of a three-link arm over CAN.",
     )
+    parser.add_argument("-v", "--verbose", action="store_true",
+                        help="show the CAN libraries' own log messages (canopen, python-can)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         try:
@@ -39,9 +42,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def configure_output(verbose: bool) -> None:
+    """Line-buffered stdout, and the CAN libraries' log messages only with -v."""
+    # progress lines reach a pipe or a file as they happen, not in 8 kB blocks
+    if not sys.stdout.isatty() and hasattr(sys.stdout, "reconfigure"):
+        sys.stdout.reconfigure(line_buffering=True)
+    if verbose:
+        logging.basicConfig(level=logging.WARNING, format="%(name)s: %(levelname)s: %(message)s")
+    else:
+        # canopen logs every SDO timeout and abort ("No SDO response received", "Transfer
+        # aborted by client ...") beside the one-line error we raise for the same event
+        logging.getLogger("canopen").setLevel(logging.CRITICAL)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    configure_output(args.verbose)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2

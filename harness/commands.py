@@ -1,13 +1,81 @@
-"""The harness's subcommands: run, config, analyze, compare, export, bench."""
+"""The harness's subcommands: run, config, analyze, compare, export, bench.
+
+Output files (--json FILE, --out FILE, --plot DIR or FILE): a missing folder is created
+(asking the user to make it first helps no one); `--json -` writes the JSON to stdout and
+the human-readable report to stderr, so the JSON can be piped.
+"""
 from __future__ import annotations
 
+import contextlib
+import functools
+import json
 import sys
+from pathlib import Path
 
 from can_bridge.settings import Sensing, Timing
 from controller.method import Hessian, MethodName
 from harness.config import load_config, parse_sets
 from plants.errors import UserError
 from plants.fields import choices
+
+
+def output_file(path: str) -> Path:
+    """`path` with its folder created; a one-line UserError if that cannot be done."""
+    p = Path(path)
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise UserError(f"{path}: {p.parent} is a file, expected a folder") from None
+    except OSError as exc:
+        raise UserError(f"{path}: cannot create its folder {p.parent} ({exc.strerror or exc})") from None
+    return p
+
+
+def prepare_outputs(*dests: str | None) -> None:
+    """Create the folders of the output files a command will write (None and - skipped)."""
+    for d in dests:
+        if d and d != "-":
+            output_file(d)
+
+
+def write_json(dest: str, obj, stdout=None, **dump) -> None:
+    """JSON to the file `dest` (its folder created), or to `stdout` (default sys.stdout)
+    for "-"."""
+    if dest == "-":
+        out = stdout or sys.stdout
+        json.dump(obj, out, indent=1, **dump)
+        out.write("\n")
+        out.flush()
+        return
+    with open(output_file(dest), "w") as fh:
+        json.dump(obj, fh, indent=1, **dump)
+    print(f"wrote {dest}")
+
+
+@contextlib.contextmanager
+def report_stream(json_dest: str | None):
+    """With `--json -` stdout carries only the JSON: the report goes to stderr. Yields the
+    real stdout, for write_json."""
+    stdout = sys.stdout
+    if json_dest == "-":
+        with contextlib.redirect_stdout(sys.stderr):
+            yield stdout
+    else:
+        yield stdout
+
+
+def file_errors(func):
+    """A file that cannot be read or written is a one-line error, not a traceback."""
+    @functools.wraps(func)
+    def wrapper(args):
+        try:
+            return func(args)
+        except OSError as exc:
+            if isinstance(exc, BrokenPipeError):
+                raise
+            name = exc.filename or "output"
+            raise UserError(f"{name}: {exc.strerror or exc}") from None
+    return wrapper
 
 
 def _add_run_options(p) -> None:
@@ -24,6 +92,9 @@ def _add_run_options(p) -> None:
 
 
 def register(sub) -> None:
+    from harness.campaign import add_engine_options
+    from harness.campaign_report import register as register_campaign
+
     run = sub.add_parser("run", help="run a session: the arm teaches itself the task, trial by trial",
                          description="Iterative HIL-OC (or a baseline) over CAN against the arm; every frame "
                                      "and decision goes to an MCAP file under logs/.")
@@ -31,6 +102,10 @@ def register(sub) -> None:
     run.add_argument("--out", help="output folder (default logs)")
     run.add_argument("--name", help="file name stem (default: date-time-method)")
     run.add_argument("--resume", metavar="LOG.mcap", help="continue the session in this log")
+    run.add_argument("--overwrite", action="store_true", help="replace an existing log of the same --name")
+    run.add_argument("--fault", action="append", metavar="SPEC",
+                     help="inject a fault: kind:target,key=value,... e.g. drop:rpdo1,p=0.01,trials=1- "
+                          "(repeatable; kinds and keys: docs/testing.md)")
     run.set_defaults(func=_run)
 
     cfg = sub.add_parser("config", help="show the effective configuration")
@@ -44,7 +119,7 @@ def register(sub) -> None:
     an = sub.add_parser("analyze", help="summarise a session log (cost, timing, frames); --plot for figures")
     an.add_argument("log", help="session .mcap file")
     an.add_argument("--plot", metavar="DIR", help="write Fig. 3 style PNGs and a compute-time histogram")
-    an.add_argument("--json", metavar="FILE", help="write the summary as JSON")
+    an.add_argument("--json", metavar="FILE", help="write the summary as JSON (- for stdout)")
     an.set_defaults(func=_analyze)
 
     cmp_ = sub.add_parser("compare", help="a cost table (and overlay plot) of several session logs")
@@ -76,9 +151,9 @@ def register(sub) -> None:
                      help="per-step QP Hessian of HIL-OC (default both: ddp is primary)")
     lqr.add_argument("--max-trials", type=int, default=50, help="HIL-OC trial budget (default 50)")
     lqr.add_argument("--alpha0", type=float, default=1.0, help="HIL-OC's first alpha (default 1)")
-    lqr.add_argument("--jobs", type=int, default=0, help="worker processes (default: all cores)")
+    add_engine_options(lqr, jobs_alias=True)
     lqr.add_argument("--plot", default=None, metavar="FILE.png", help="write log eps against s")
-    lqr.add_argument("--json", default=None, metavar="FILE", help="write every number as JSON")
+    lqr.add_argument("--json", default=None, metavar="FILE", help="write every number as JSON (- for stdout)")
     lqr.set_defaults(func=_bench_lqr)
 
     arm = bsub.add_parser("arm", help="Section VI: HIL-OC, FF, FB, RTI and the ideal optimum on the FMU arm",
@@ -91,8 +166,9 @@ def register(sub) -> None:
     arm.add_argument("--config", metavar="FILE", help="base configuration (default: the built-in one)")
     arm.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override one field")
     arm.add_argument("--out", default="logs/bench-arm", help="folder for the sessions' logs")
-    arm.add_argument("--json", default=None, metavar="FILE", help="write every number as JSON")
+    arm.add_argument("--json", default=None, metavar="FILE", help="write every number as JSON (- for stdout)")
     arm.add_argument("--plot", default=None, metavar="FILE.png", help="bar chart and cost per trial")
+    add_engine_options(arm, jobs_alias=True)
     arm.set_defaults(func=_bench_arm)
 
     wire = bsub.add_parser("wire", help="CAN wire benchmarks: codec, lockstep wire overhead, real-time jitter",
@@ -101,25 +177,37 @@ def register(sub) -> None:
     wire.add_argument("rest", nargs="*", metavar="ARG", help="arguments of can_bridge.bench (see -- --help)")
     wire.set_defaults(func=_bench_wire)
 
+    saf = bsub.add_parser("safety", help="time to the safe state for each fault (docs/safety.md)",
+                          description="Forwards to python -m harness.safety_bench: --bus (default "
+                                      "socketcan:vcan0), --tries, --scenarios, --timings, --json.")
+    saf.add_argument("rest", nargs="*", metavar="ARG", help="arguments of harness.safety_bench")
+    saf.set_defaults(func=_bench_safety)
+
     tim = bsub.add_parser("timing", help="online step, offline sweep and MPC step timings",
                           description="Medians and p99 of HIL-OC's online step (m = 3 arm, m = 20 cLQR), "
                                       "its offline sweep (arm n = 6, N = 4000; cLQR n = 20, N = 50) and "
                                       "one MPC(20) step.")
     tim.add_argument("--repeats", type=int, default=20, help="repetitions of the arm sweep (default 20)")
-    tim.add_argument("--json", default=None, metavar="FILE", help="write the figures as JSON")
+    tim.add_argument("--json", default=None, metavar="FILE", help="write the figures as JSON (- for stdout)")
     tim.set_defaults(func=_bench_timing)
+
+    register_campaign(sub)
+    from harness.testing import register as register_testing
+    register_testing(sub)        # hil test: fault scenarios and verdicts
+    from harness.replay import register as register_replay
+    register_replay(sub)         # hil replay: a logged trial through the controller again
 
 
 def _run(args):
     from harness.session import Session
     if args.resume:
-        if args.config or args.set or args.method or args.bus or args.param:
+        if args.config or args.set or args.method or args.bus or args.param or args.fault:
             raise UserError("--resume: the session continues with the configuration in its log; "
                             "only --trials may raise its trial budget")
         session = Session.resume(args.resume, max_trials=args.trials)
         print(f"resuming {args.resume}: {len(session.replay)} completed trials replayed")
     else:
-        session = Session(load_config(args))
+        session = Session(load_config(args), overwrite=args.overwrite)
     res = session.run()
     print(f"{'interrupted' if res.interrupted else 'finished'}: {len(res.outcomes)} trials, "
           f"{sum(o.accepted for o in res.outcomes)} accepted, best cost {res.best_cost:.6g}"
@@ -138,39 +226,42 @@ def _config_show(args):
     return 0
 
 
+@file_errors
 def _analyze(args):
-    import json
     from harness.analyze import open_log, plot_session, print_summary, summarize
     log = open_log(args.log)
     s = summarize(log)
-    print_summary(s)
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(s, fh, indent=1, default=str)
-        print(f"wrote {args.json}")
-    if args.plot:
-        for p in plot_session(log, args.plot):
-            print(f"wrote {p}")
+    with report_stream(args.json) as stdout:
+        print_summary(s)
+        if args.json:
+            write_json(args.json, s, stdout, default=str)
+        if args.plot:
+            for p in plot_session(log, args.plot):
+                print(f"wrote {p}")
     return 0
 
 
+@file_errors
 def _compare(args):
     from harness.analyze import compare
     compare(args.logs, args.plot)
     return 0
 
 
+@file_errors
 def _export(args):
     from harness.analyze import export
     print(f"wrote {export(args.log, args.format, args.out)}")
     return 0
 
 
+@file_errors
 def _bench_lqr(args):
     from harness.bench import cmd_bench_lqr
     return cmd_bench_lqr(args)
 
 
+@file_errors
 def _bench_arm(args):
     from harness.arm_bench import cmd
     return cmd(args)
@@ -181,6 +272,12 @@ def _bench_wire(args):
     return main(args.rest)
 
 
+def _bench_safety(args):
+    from harness.safety_bench import main
+    return main(args.rest)
+
+
+@file_errors
 def _bench_timing(args):
     from harness.bench import cmd_bench_timing
     return cmd_bench_timing(args)

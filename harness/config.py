@@ -16,12 +16,12 @@ Every error names the field and what was expected, in one line (plants.errors.Us
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 import tomllib
 
 from can_bridge.settings import PlantSettings, WireSettings
-from controller.hiloc import HILOCSettings
+from controller.hiloc import AlphaPolicy, HILOCSettings
 from controller.method import MethodName
 from controller.problem import ArmTask, ModelSettings
 from plants.errors import UserError
@@ -40,11 +40,16 @@ class MethodSettings(HILOCSettings):
     first two leave the fixed point unchanged."""
 
     name: MethodName = choice(MethodName.HILOC)
+    # measured best on both benches (README "Reproducing the paper"): the trust-region step
+    # with the Riccati sweep and model learning; `--set method.alpha_policy=paper` is the paper
+    alpha_policy: AlphaPolicy = redefault(HILOCSettings, "alpha_policy", AlphaPolicy.TRUST)
+    mu0: float = redefault(HILOCSettings, "mu0", 0.3)
     h_floor: float = redefault(HILOCSettings, "h_floor", 0.1)
     coupling: float = redefault(HILOCSettings, "coupling", 0.0)
     alpha0: float = redefault(HILOCSettings, "alpha0", 1.0 / 32)
     max_trials: int = redefault(HILOCSettings, "max_trials", 30)
     rti_every: int = number(20, positive=True, integer=True)
+    rti_horizon: int = number(0, nonneg=True, integer=True)   # steps; 0 = the rest of the task
     alg1_max_iter: int = number(300, positive=True, integer=True)
 
 
@@ -67,15 +72,21 @@ class Config:
     wire: WireSettings = field(default_factory=WireSettings)
     method: MethodSettings = field(default_factory=MethodSettings)
     output: OutputSettings = field(default_factory=OutputSettings)
+    faults: tuple = ()     # [[faults]]: can_bridge.faults.FaultSpec, injected by the rig
 
     def as_dict(self) -> dict:
-        return {f.name: getattr(self, f.name).as_dict() for f in fields(self)}
+        """The sections (the faults are `faults`, a list: see to_toml)."""
+        return {f.name: getattr(self, f.name).as_dict() for f in fields(self) if f.name in SECTIONS}
 
     def to_toml(self) -> str:
         lines = []
         for sec, body in self.as_dict().items():
             lines.append(f"[{sec}]")
             lines += [f"{k} = {_toml_value(v)}" for k, v in body.items()]
+            lines.append("")
+        for f in self.faults:
+            lines.append("[[faults]]")
+            lines += [f"{k} = {_toml_value(v)}" for k, v in f.as_dict().items()]
             lines.append("")
         return "\n".join(lines)
 
@@ -85,7 +96,14 @@ class Config:
         for k, v in sections.items():
             if k not in d:
                 raise ConfigError(f"config: unknown section [{k}]; expected one of " + ", ".join(d))
-        return from_dict({**d, **{k: {**d[k], **v} for k, v in sections.items()}})
+        return from_dict({**d, **{k: {**d[k], **v} for k, v in sections.items()},
+                          "faults": [f.as_dict() for f in self.faults]})
+
+    def with_faults(self, *specs) -> "Config":
+        """A copy with more faults (tables or compact --fault texts), checked."""
+        from can_bridge.faults import parse_fault
+        extra = [parse_fault(s, len(self.faults) + i) for i, s in enumerate(specs)]
+        return replace(self, faults=self.faults + tuple(extra))
 
     def hiloc_settings(self) -> HILOCSettings:
         return HILOCSettings.of(self.method)
@@ -96,11 +114,12 @@ class Config:
     def make_model(self):
         return self.model.model(self.task.dt)
 
-    def rig_spec(self, truth: bool = True):
+    def rig_spec(self, truth: bool = True, first_trial: int = 0):
         """The rig of this configuration (can_bridge.rig), ground truth collected by default."""
         from can_bridge.rig import RigSpec
         return RigSpec(wire=self.wire, plant=self.plant, period=self.task.dt,
-                       x0=tuple(self.make_problem().x0), truth=truth)
+                       x0=tuple(self.make_problem().x0), truth=truth, faults=self.faults,
+                       first_trial=first_trial)
 
 
 def _toml_value(v) -> str:
@@ -120,6 +139,8 @@ def from_dict(d: dict) -> Config:
         raise ConfigError("config: expected a table at the top level")
     out = {}
     for sec, body in d.items():
+        if sec == "faults":      # [[faults]]: an array of tables, checked by can_bridge.faults
+            continue
         if sec not in SECTIONS:
             raise ConfigError(f"config: unknown section [{sec}]; expected one of " + ", ".join(SECTIONS))
         if not isinstance(body, dict):
@@ -134,7 +155,12 @@ def from_dict(d: dict) -> Config:
             out[sec] = cls(**d.get(sec, {}))
         except SettingError as exc:
             raise ConfigError(f"config {sec}.{exc.name}: {exc.detail}") from None
-    return Config(**out)
+    from can_bridge.faults import parse_faults
+    try:
+        faults = parse_faults(d.get("faults"), "config faults")
+    except UserError as exc:
+        raise ConfigError(str(exc)) from None
+    return Config(**out, faults=faults)
 
 
 def load(path: str | Path | None) -> Config:
@@ -195,7 +221,8 @@ def load_config(args) -> Config:
         quick.setdefault("plant", {})["params"] = {**cfg.plant.params, **params}
     for sec, body in quick.items():
         sets.setdefault(sec, {}).update(body)
-    return cfg.with_overrides(**sets) if sets else cfg
+    cfg = cfg.with_overrides(**sets) if sets else cfg
+    return cfg.with_faults(*getattr(args, "fault", None) or ())
 
 
 __all__ = ["Config", "ConfigError", "MethodSettings", "OutputSettings", "SECTIONS", "from_dict",

@@ -17,23 +17,28 @@ logged and the file is closed, so it holds every completed trial.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 import hashlib
 import json
+import os
 import signal
 import time
 from pathlib import Path
 
 import numpy as np
 
-from controller.method import Method, MethodName
+from controller.method import LearningMethod, Method, MethodName, TimedPolicy
 from harness.config import Config, from_dict
-from harness.mcap_log import McapLog, stamp
+from harness.mcap_log import McapLog, frame_message, stamp
 from harness.trial import FrameBuffer, run_trial
 from plants.errors import UserError
 
 
-MAX_FILLED = 0.01  # real time: at most 1 % of a trial's steps may have missed their deadline
+def too_many_missed(filled: int, N: int, fraction: float) -> bool:
+    """Real time: a trial with more than `fraction` of its N steps completed after a missed
+    deadline (interpolated state, held setpoint) cannot be used ([wire] max_missed_fraction)."""
+    return filled > fraction * N
 
 
 class SessionAborted(RuntimeError):
@@ -49,7 +54,9 @@ def _alg1_cached(config: Config, problem, model, cache_dir: Path):
 
     key = hashlib.sha256(json.dumps({"task": config.as_dict()["task"], "model": config.as_dict()["model"],
                                      "hessian": config.method.hessian,
-                                     "iters": config.method.alg1_max_iter}, sort_keys=True).encode()).hexdigest()[:16]
+                                     "iters": config.method.alg1_max_iter,
+                                     "alg1": "exact-1"},   # the solver's version: old caches differ
+                         sort_keys=True).encode()).hexdigest()[:16]
     path = cache_dir / f"alg1-{key}.npz"
     if path.is_file():
         z = np.load(path)
@@ -58,7 +65,9 @@ def _alg1_cached(config: Config, problem, model, cache_dir: Path):
         return Alg1Result(U, X, float(z["cost"]), int(z["iterations"]), str(z["status"]), sweep)
     sol = algorithm1(problem, model, hessian=config.method.hessian, max_iter=config.method.alg1_max_iter)
     cache_dir.mkdir(parents=True, exist_ok=True)
-    np.savez(path, U=sol.U, X=sol.X, cost=sol.cost, iterations=sol.iterations, status=sol.status)
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")   # never a half-written cache
+    np.savez(tmp, U=sol.U, X=sol.X, cost=sol.cost, iterations=sol.iterations, status=sol.status)
+    os.replace(tmp, path)
     return sol
 
 
@@ -74,7 +83,8 @@ def build_method(config: Config, problem, model, cache_dir: Path) -> Method:
         return FF(problem, sol)
     if name == MethodName.FB:
         return FB(problem, sol)
-    return RTIMPC(problem, model, sol.U, every=config.method.rti_every, hessian=config.method.hessian)
+    return RTIMPC(problem, model, sol.U, every=config.method.rti_every,
+                  horizon=config.method.rti_horizon)
 
 
 # ---- reading a session's trials back -----------------------------------------------
@@ -101,17 +111,23 @@ class SessionResult:
     interrupted: bool = False
 
 
+def say(*args) -> None:
+    """The default progress output: one line per trial, flushed (stdout may be a pipe)."""
+    print(*args, flush=True)
+
+
 @dataclass
 class Session:
     config: Config
     path: Path | None = None
-    out: object = print
+    out: object = say
     replay: list = field(default_factory=list)   # completed trials to replay (resume)
     resumed_from: Path | None = None
     old_log: object = None
+    overwrite: bool = False                      # replace an existing log of the same name
 
     @classmethod
-    def resume(cls, log_path: str | Path, out=print, max_trials: int | None = None) -> "Session":
+    def resume(cls, log_path: str | Path, out=say, max_trials: int | None = None) -> "Session":
         """Continue the session of `log_path` (with a larger trial budget if given)."""
         log_path = Path(log_path)
         config, log = read_session(log_path)
@@ -130,14 +146,21 @@ class Session:
 
     def _default_path(self) -> Path:
         o = self.config.output
-        name = o.name or time.strftime(f"%Y%m%d-%H%M%S-{self.config.method.name}")
-        return Path(o.dir) / f"{name}.mcap"
+        if o.name:
+            return Path(o.dir) / f"{o.name}.mcap"
+        name = time.strftime(f"%Y%m%d-%H%M%S-{self.config.method.name}")
+        path, k = Path(o.dir) / f"{name}.mcap", 1
+        while path.exists():   # two sessions within a second: a new name, not a refusal
+            path, k = Path(o.dir) / f"{name}-{k}.mcap", k + 1
+        return path
 
     def run(self) -> SessionResult:
         cfg = self.config
         problem = cfg.make_problem()
         model = cfg.make_model()
         path = self.path or self._default_path()
+        if path.exists() and not self.overwrite:
+            raise UserError(f"log {path} exists; use --overwrite to replace it")
         cache = Path(cfg.output.dir) / ".cache"
         if cfg.method.name != MethodName.HILOC:
             self.out(f"{cfg.method.name.upper()}: Algorithm 1 on the model (cached in {cache}) ...")
@@ -151,21 +174,6 @@ class Session:
         import zipfile
         with zipfile.ZipFile(fmu_path) as z:
             md = z.read("modelDescription.xml")
-        log = McapLog(path, cfg.to_toml(), {"method": cfg.method.name, "bus": cfg.wire.bus,
-                                             "resumed_from": self.resumed_from or "",
-                                             "started": time.strftime("%Y-%m-%dT%H:%M:%S")}, md)
-        now = time.time_ns()
-        log.put("/session/event", now, {"timestamp": stamp(now), "kind": "start",
-                                        "text": f"{cfg.method.name} on {cfg.wire.bus}, offline {offline_s:.1f} s"})
-        if self.old_log is not None:
-            keep = {t["trial"] for t in self.replay}
-            for topic, t_ns, raw in self.old_log.raw:
-                if topic == "/session/event" or json.loads(raw).get("trial") in keep:
-                    log.put_raw(topic, t_ns, raw)
-        if self.replay:
-            now = time.time_ns()
-            log.put("/session/event", now, {"timestamp": stamp(now), "kind": "resume",
-                                            "text": f"replayed {len(self.replay)} trials from {self.resumed_from}"})
         interrupted = False
         old_term = signal.getsignal(signal.SIGTERM)
 
@@ -174,24 +182,46 @@ class Session:
 
         if threading_main():
             signal.signal(signal.SIGTERM, on_term)
-        rig = None
+        rig = log = None
+        discard = False
+        self._started = False
+        self._injected: list = []     # this trial's fault injections (can_bridge.faults)
         frames = FrameBuffer()
         try:
             from can_bridge.rig import open_rig
-            rig = open_rig(cfg.rig_spec(), on_frame=frames)
+            # the rig before the log: a refused bus or plant leaves no file behind
+            spec = cfg.rig_spec()
+            if self.replay:   # resume: fault windows count trials from the log's first
+                spec = dataclasses.replace(spec, first_trial=len(self.replay))
+            rig = open_rig(spec, on_frame=frames)
+            log = McapLog(path, cfg.to_toml(), {"method": cfg.method.name, "bus": cfg.wire.bus,
+                                                 "resumed_from": self.resumed_from or "",
+                                                 "started": time.strftime("%Y-%m-%dT%H:%M:%S")}, md)
+            now = time.time_ns()
+            log.put("/session/event", now, {"timestamp": stamp(now), "kind": "start",
+                                            "text": f"{cfg.method.name} on {cfg.wire.bus}, offline {offline_s:.1f} s"})
+            if self.old_log is not None:
+                keep = {t["trial"] for t in self.replay}
+                for topic, t_ns, raw in self.old_log.raw:
+                    if topic == "/session/event" or json.loads(raw).get("trial") in keep:
+                        log.put_raw(topic, t_ns, raw)
+            if self.replay:
+                now = time.time_ns()
+                log.put("/session/event", now, {"timestamp": stamp(now), "kind": "resume",
+                                                "text": f"replayed {len(self.replay)} trials from {self.resumed_from}"})
+                log.flush()
             self.out(f"session {path} ({cfg.method.name}, {cfg.wire.bus}, {cfg.wire.timing}, "
                      f"{problem.N} steps of {problem.dt * 1e3:g} ms)")
             while not method.done:
                 self._one_trial(method, rig, frames, problem, log)
+            if isinstance(method, LearningMethod) and method.model_reports:
+                # the learned model, for a later session's [model] params_file
+                method.learner.save(path.with_suffix(".params.json"))
+                self.out(f"learned model: {path.with_suffix('.params.json')}")
         except KeyboardInterrupt:
+            if log is None:
+                raise
             interrupted = True
-            if rig is not None:  # the partial trial's frames, the safe-state commands among them
-                k = len(method.outcomes)
-                for (ts, d, cid, ext, dlc, data, err) in frames.take():
-                    t = int(ts * 1e9)
-                    log.put("/can/frame", t, {"timestamp": stamp(t), "trial": k, "dir": d, "id": cid,
-                                              "extended": ext, "dlc": dlc, "data": list(data),
-                                              "error": err})
             now = time.time_ns()
             log.put("/session/event", now, {"timestamp": stamp(now), "kind": "interrupted",
                                             "text": f"interrupted during trial {len(method.outcomes)}; "
@@ -202,17 +232,29 @@ class Session:
             log.put("/session/event", now, {"timestamp": stamp(now), "kind": "aborted", "text": str(exc)})
             self.out(f"aborted: {exc}")
             raise UserError(f"session aborted: {exc} (log: {path})") from None
+        except BaseException:
+            discard = not self._started   # failed before its first trial: no log to keep
+            raise
         finally:
             try:
                 if rig is not None:
                     rig.close()
+                # frames after the last trial: an interrupted trial's safe-state commands,
+                # the rig's own shutdown
+                for f in sorted(frames.take(), key=lambda f: f[0]) if log is not None else ():
+                    log.put("/can/frame", f[0], frame_message(len(method.outcomes), f))
             finally:
-                now = time.time_ns()
-                log.put("/session/event", now, {"timestamp": stamp(now), "kind": "finish",
-                                                "text": method.reason})
-                log.close()
-                if threading_main():
-                    signal.signal(signal.SIGTERM, old_term)
+                try:
+                    if log is not None:
+                        now = time.time_ns()
+                        log.put("/session/event", now, {"timestamp": stamp(now), "kind": "finish",
+                                                        "text": method.reason})
+                        log.close()
+                        if discard:
+                            path.unlink(missing_ok=True)
+                finally:
+                    if threading_main():
+                        signal.signal(signal.SIGTERM, old_term)
         best = min((o.cost for o in method.outcomes if o.accepted), default=float("nan"))
         return SessionResult(path, method.outcomes, method.done, method.reason, best, interrupted)
 
@@ -222,22 +264,31 @@ class Session:
         sweep_ms = (time.perf_counter() - t) * 1e3
         x_ref = method.reference if policy.updates is not None else None
         trial_index = len(method.outcomes)
+        self._started = True
+        if rig.faults is not None:   # host faults (policy overruns) wrap the policy, not the controller
+            policy = rig.faults.wrap_policy(policy, trial_index)
         data = run_trial(rig, frames, policy, problem)
+        self._injected = rig.faults.take() if rig.faults is not None else []
         rec = data.record
         if rec.aborted:
             self._log_trial(log, trial_index, data, policy, x_ref, None, sweep_ms, method, problem)
             raise SessionAborted(f"trial {trial_index}: {rec.abort_reason}")
         X, U, filled = data.completed()
-        if filled > MAX_FILLED * problem.N:
+        limit = self.config.wire.max_missed_fraction
+        if too_many_missed(filled, problem.N, limit):
             self._log_trial(log, trial_index, data, policy, x_ref, None, sweep_ms, method, problem)
             raise SessionAborted(f"trial {trial_index}: {filled} of {problem.N} steps missed their "
-                                 f"deadline (more than {MAX_FILLED:.0%}); the trial cannot be used")
+                                 f"deadline (more than {limit:.2%}, [wire] max_missed_fraction); "
+                                 "the trial cannot be used")
         data.X, data.U, data.filled = X, U, filled
         outcome = method.finish_trial(X, U)
         self._log_trial(log, trial_index, data, policy, x_ref, outcome, sweep_ms, method, problem)
-        # wait for the writer: encoding alongside the sweep or the next trial would compete
-        # for the interpreter (measured: sweep 20 ms -> 800 ms) and distort their timing
-        log.flush()
+        if isinstance(method, LearningMethod) and len(method.model_reports) > trial_index:
+            now = time.time_ns()
+            report = {k: v for k, v in method.model_reports[trial_index].items()
+                      if isinstance(v, (int, float, bool, str, list, dict))}
+            log.put("/model/params", now, {**report, "timestamp": stamp(now), "trial": trial_index})
+            log.flush()
 
     def _log_trial(self, log, trial, data, policy, x_ref, outcome, sweep_ms, method, problem):
         rec = data.record
@@ -256,21 +307,28 @@ class Session:
                    "cost_change": outcome.cost_change if outcome else float("nan"),
                    "sweep_ms": sweep_ms, "steps": int(n), "wall_s": data.wall_s,
                    "aborted": bool(rec.aborted), "abort_reason": rec.abort_reason or "",
-                   "misses": int(np.count_nonzero(rec.miss[:n])),
+                   "misses": int(np.count_nonzero(rec.miss)),   # missed steps have no policy call
                    "filled_steps": data.filled,
                    "compute_p50_us": float(np.median(comp)), "compute_p99_us": float(np.percentile(comp, 99)),
                    "compute_max_us": float(comp.max()),
+                   **_phase_stats(policy),
                    "frames_tx": dict(rec.frames_tx), "frames_rx": dict(rec.frames_rx),
                    "done": bool(method.done), "reason": method.reason}
         bundle = {"trial": trial, "t0_ns": data.t0_ns, "t0_perf": data.t0_perf, "frames": data.frames,
                   "x": X, "x_ref": x_ref, "u": rec.u_policy, "u_sent": U,
                   "du": policy.updates, "compute": rec.compute, "slack": rec.slack,
-                  "miss": rec.miss, "t_meas": rec.t_meas, "enc_raw": rec.enc_raw,
+                  "miss": rec.miss, "t_meas": rec.t_meas, "t_sync": rec.t_sync, "enc_raw": rec.enc_raw,
                   "enc_valid": rec.enc_valid, "truth": truth}
         log.put_trial(bundle)
+        for r in self._injected:     # before the summary: a cut file never has one without them
+            log.put("/fault/injected", r["t_ns"], {"timestamp": stamp(r["t_ns"]), **r})
+        self._injected = []
         t_end = data.t0_ns + int(data.wall_s * 1e9)
         summary["timestamp"] = stamp(t_end)
         log.put("/trial/summary", t_end, summary)
+        # on disk (chunk closed, fsync) before the trial is reported or the next one starts;
+        # waiting also keeps the encoding away from the sweep's and the trial's timing
+        log.flush()
         if outcome is not None:
             flag = "accepted" if outcome.accepted else "REJECTED"
             true_txt = f" (true {cost_true:.5g})" if cost_true == cost_true else ""
@@ -292,3 +350,16 @@ def _truth(truth: dict | None, problem) -> dict | None:
 def threading_main() -> bool:
     import threading
     return threading.current_thread() is threading.main_thread()
+
+
+def _phase_stats(policy) -> dict:
+    """p50/p99/max of a timed policy's phases, in us (RTI), for the trial summary."""
+    if not isinstance(policy, TimedPolicy):
+        return {}
+    out = {}
+    for name, t in policy.phase_times.items():
+        t = np.asarray(t, float) * 1e6
+        if len(t):
+            out[name] = {"p50": float(np.median(t)), "p99": float(np.percentile(t, 99)),
+                         "max": float(t.max())}
+    return {"phases_us": out} if out else {}

@@ -1,7 +1,8 @@
 """One trial over a rig (can_bridge.rig): the frames it put on the bus, what it measured.
 
 Every frame in both directions goes to an in-memory `FrameBuffer` (the rig's frame tap)
-that the session hands to the log after the trial. `run_trial` resets the plant to x0
+that the session hands to the log after the trial: a trial's frames are all those since the
+previous one (connect, reset and enable included). `run_trial` resets the plant to x0
 (bench only; on the robot a homing move), runs the SYNC-driven loop with the policy and
 returns the record, the frames and the ground truth.
 """
@@ -16,15 +17,17 @@ import numpy as np
 
 
 class FrameBuffer:
-    """on_frame hook: one tuple per frame, appended in the receiving thread (cheap)."""
+    """on_frame hook: one tuple per frame, appended in the tapping thread (cheap). Every
+    frame is stamped here, on one clock (time.time_ns), whatever stamp the bus gave it:
+    kernel receive times and user-space send times do not mix in one log."""
 
     def __init__(self):
         self.frames: list[tuple] = []
 
     def __call__(self, msg, direction: str) -> None:
-        ts = msg.timestamp if msg.timestamp else time.time()
-        self.frames.append((ts, direction, msg.arbitration_id, bool(msg.is_extended_id), msg.dlc,
-                            bytes(msg.data), bool(msg.is_error_frame)))
+        self.frames.append((time.time_ns(), direction, msg.arbitration_id, bool(msg.is_extended_id),
+                            bool(msg.is_remote_frame), msg.dlc, bytes(msg.data),
+                            bool(msg.is_error_frame)))
 
     def take(self) -> list[tuple]:
         out, self.frames = self.frames, []
@@ -34,7 +37,7 @@ class FrameBuffer:
 @dataclass
 class TrialData:
     record: Any              # can_bridge.controller_node.RunRecord
-    frames: list             # (wall time s, dir, id, extended, dlc, data, error)
+    frames: list             # FrameBuffer tuples since the last trial (its set-up included)
     truth: dict | None       # ground truth arrays (x (M, 6), counter) or None
     t0_ns: int
     t0_perf: float
@@ -69,7 +72,6 @@ def run_trial(rig, frames: FrameBuffer, policy, problem) -> TrialData:
         ctl.reset_plant(problem.x0)
     if rig.truth is not None:
         rig.truth.take()      # drop what came before this trial
-    frames.take()
     t0_ns, t0p = time.time_ns(), time.perf_counter()
     rec = ctl.run(policy, problem.N, x0_hint=problem.x0)
     wall = time.perf_counter() - t0p

@@ -22,11 +22,13 @@ T = 1e-3
 @pytest.fixture(scope="module")
 def vcan_plant():
     """`hil plant` in its own process on vcan0, tolerant of UML's scheduling hiccups in
-    real time (a drive faults only after 1000 SYNCs without a setpoint)."""
+    real time (a drive faults only after 1000 SYNCs without a setpoint or 1000 cycles
+    without SYNC): these tests are about the wire, not the host's punctuality."""
     from can_bridge.rig import PlantProcess, start_plant_process, stop_plant_process
 
     spec = "socketcan:vcan0"
-    proc = start_plant_process(PlantProcess(bus=spec, period=T, rpdo_timeout=1000))
+    proc = start_plant_process(PlantProcess(bus=spec, period=T, rpdo_timeout=1000,
+                                            sync_loss_cycles=1000))
     try:
         yield spec, proc
     finally:

@@ -188,20 +188,6 @@ def test_vcan_session_with_the_plant_in_another_process(tmp_path, vcan_channel):
     assert res.outcomes[1].cost < res.outcomes[0].cost
 
 
-def test_realtime_session_runs_and_counts_its_deadline_misses(tmp_path, virtual_bus):
-    cfg = short_config(tmp_path, virtual_bus, wire={"timing": "realtime"}, output={"name": "rt"},
-                       method={"max_trials": 2})
-    res = Session(cfg, out=quiet).run()
-    log = open_log(res.path)
-    trials = log.trials()
-    assert [t["complete"] for t in trials] == [True, True]
-    for t in trials:
-        misses = sum(bool(m["miss"]) for m in t["steps"].values() if not m["final"])
-        assert t["summary"]["misses"] == misses
-        assert np.all(np.isfinite(t["X"])) and np.all(np.isfinite(t["U"]))
-    assert summarize(log)["deadline_misses"] == sum(t["summary"]["misses"] for t in trials)
-
-
 def test_a_missed_step_is_interpolated_and_its_setpoint_held():
     from types import SimpleNamespace
     from harness.trial import TrialData

@@ -1,0 +1,413 @@
+"""Bad input is one clear line, and nothing is lost: each test feeds one input of the safety
+issue "Clear errors, nothing lost" (A1-A12) through the `hil` CLI in a subprocess (and the
+Python API where that is the door), and checks the one-line `hil: error: ...` (status 2)
+or that the output arrived where it was asked to go."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import threading
+from pathlib import Path
+
+import can
+import pytest
+
+from can_bridge.bus import VIRTUAL_OPTIONS, open_bus, parse_spec
+from can_bridge.settings import PlantSettings
+from controller.problem import MAX_STEPS, MAX_WEIGHT, ArmTask, ModelSettings
+from harness.config import Config
+from harness.session import Session
+from plants.errors import UserError
+from plants.fields import SettingError
+
+ROOT = Path(__file__).resolve().parents[2]
+HIL = [sys.executable, "-m", "harness.cli"]
+
+
+def hil(*args, timeout=120, **kw):
+    return subprocess.run(HIL + [str(a) for a in args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout, **kw)
+
+
+def one_line_error(r, *fragments):
+    """Status 2, exactly one stderr line `hil: error: ...` holding every fragment."""
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    assert len(lines) == 1 and lines[0].startswith("hil: error: "), r.stderr
+    for f in fragments:
+        assert f in lines[0], (f, lines[0])
+    return lines[0]
+
+
+def quiet(*_):
+    pass
+
+
+def held(cmd, tmp_path, script):
+    """A wrapper process (stdout, stderr piped; its first argument is tmp_path) killed after
+    120 s whatever happens, so a line that never comes fails the test instead of hanging it."""
+    f = tmp_path / "wrapper.py"
+    f.write_text(script)
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}   # buffered, as usual
+    p = subprocess.Popen([sys.executable, str(f), str(tmp_path), *cmd], cwd=ROOT, env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    timer = threading.Timer(120, p.kill)
+    timer.start()
+    return p, timer
+
+
+def short_config(tmp_path, bus, **sections):
+    base = {"task": {"T": 0.2}, "method": {"max_trials": 2}, "output": {"dir": str(tmp_path)},
+            "wire": {"bus": bus}}
+    for k, v in sections.items():
+        base.setdefault(k, {}).update(v)
+    return Config().with_overrides(**base)
+
+
+@pytest.fixture(scope="module")
+def session_log(tmp_path_factory):
+    """A complete 3-trial log of 0.2 s trials (the input of the analysis tests)."""
+    d = tmp_path_factory.mktemp("log")
+    cfg = short_config(d, f"virtual:bad-input-{os.getpid()}", method={"max_trials": 3},
+                       output={"name": "a"})
+    return Session(cfg, out=quiet).run().path
+
+
+# ---- A1: negative parameters ---------------------------------------------------------------
+
+def test_a1_negative_model_params_name_the_field():
+    r = hil("run", "--set", "model.params={m1=-1.0}", "--trials", "1")
+    one_line_error(r, "config model.params: arm parameter m1: expected >= 0, got -1.0")
+    with pytest.raises(SettingError) as e:
+        ModelSettings(params={"m1": -1.0})
+    assert e.value.name == "params"
+    with pytest.raises(SettingError, match="arm parameter l1: expected > 0"):
+        ModelSettings(preset="TRUE", params={"l1": 0.0})
+    m = ModelSettings(params={"m1": 2.0})
+    assert m.arm_params().m1 == 2.0 and m.model(1e-3).model.params.m1 == 2.0
+
+
+def test_a1_negative_params_in_a_toml_file_and_for_the_plant(tmp_path):
+    f = tmp_path / "neg.toml"
+    f.write_text("[model]\nparams = { m1 = -1.0 }\n")
+    one_line_error(hil("config", "show", f), "config model.params: arm parameter m1: expected >= 0, got -1.0")
+    f.write_text("[plant]\nparams = { b2 = -0.5 }\n")
+    one_line_error(hil("run", "--config", f), "config plant.params: arm parameter b2: expected >= 0, got -0.5")
+    one_line_error(hil("run", "--param", "m1=-1", "--out", tmp_path / "o"),
+                   "config plant.params: arm parameter m1: expected >= 0, got -1.0")
+    assert not (tmp_path / "o").exists()
+    with pytest.raises(SettingError, match="arm parameter v_c: expected > 0"):
+        PlantSettings(params={"v_c": 0.0})
+
+
+# ---- A2: a trial too long to fit in memory ----------------------------------------------------
+
+def test_a2_a_huge_T_is_refused_with_the_step_limit():
+    r = hil("run", "--set", "task.T=100000", timeout=30)
+    one_line_error(r, "config task.T: 100000 s at dt = 0.001 s is 100000000 steps; "
+                      f"at most {MAX_STEPS} steps fit", "GiB per 100k steps")
+    assert ArmTask(T=MAX_STEPS * 1e-3).problem().N == MAX_STEPS
+    with pytest.raises(SettingError, match="steps fit"):
+        ArmTask(T=(MAX_STEPS + 1) * 1e-3)
+    with pytest.raises(SettingError, match="steps fit"):
+        ArmTask(T=1.0, dt=1e-9)       # the same limit through a tiny period
+
+
+# ---- A3: weights that overflow ---------------------------------------------------------------
+
+def test_a3_huge_weights_are_refused_naming_the_entry():
+    one_line_error(hil("run", "--set", "task.Q=[1e308, 1e308]"),
+                   "config task.Q[0]: expected a weight of at most 1e+12, got 1e+308")
+    one_line_error(hil("run", "--set", "task.R=[1, 1e13, 1]"), "config task.R[1]: expected a weight of at most")
+
+
+def test_a3_the_largest_weights_still_run_a_session(tmp_path, virtual_bus):
+    w = MAX_WEIGHT
+    cfg = short_config(tmp_path, virtual_bus, task={"Q": [w, w], "R": [w, w, w]},
+                       method={"max_trials": 3})
+    res = Session(cfg, out=quiet).run()
+    assert len(res.outcomes) == 3 and res.outcomes[0].accepted
+    assert all(o.cost == o.cost and o.cost < float("inf") for o in res.outcomes)
+
+
+# ---- A4: a python-can interface that raises anything ------------------------------------------
+
+def test_a4_kvaser_without_its_library_is_one_line(tmp_path):
+    r = hil("run", "--bus", "kvaser:0", "--trials", "1", "--out", tmp_path)
+    one_line_error(r, "bus 'kvaser:0': cannot open (")
+    assert "Traceback" not in r.stderr and not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("exc", [NameError("name 'canGetNumberOfChannels' is not defined"),
+                                 RuntimeError("driver crashed"), KeyError("channel"),
+                                 AttributeError("no attribute 'x'"), can.CanInitializationError("init"),
+                                 OSError(19, "No such device"), Exception()])
+def test_a4_any_exception_of_a_bus_constructor_is_a_user_error(monkeypatch, exc):
+    def bus(*a, **k):
+        raise exc
+    monkeypatch.setattr(can, "Bus", bus)
+    with pytest.raises(UserError, match=r"^bus 'pcan:PCAN_USBBUS1': cannot open \(.+\)$") as e:
+        open_bus("pcan:PCAN_USBBUS1")
+    assert "\n" not in str(e.value)
+
+
+# ---- A5: unknown virtual bus options -----------------------------------------------------------
+
+def test_a5_unknown_virtual_options_are_refused_with_the_accepted_ones(tmp_path):
+    r = hil("run", "--bus", "virtual,foo=1", "--trials", "1", "--out", tmp_path)
+    one_line_error(r, "bus spec 'virtual,foo=1': unknown virtual bus option 'foo'; accepted: "
+                      "receive_own_messages, preserve_timestamps")
+    assert not list(tmp_path.iterdir())
+    with pytest.raises(UserError, match="expects true or false"):
+        parse_spec("virtual,receive_own_messages=1")
+    with pytest.raises(UserError, match="unknown virtual bus option 'rx_queue_size'"):
+        parse_spec("virtual:x,rx_queue_size=10")
+
+
+def test_a5_the_accepted_virtual_options_work():
+    spec = "virtual:opts-" + str(os.getpid()) + "," + ",".join(f"{o}=true" for o in VIRTUAL_OPTIONS)
+    bus = open_bus(spec)
+    try:
+        assert bus.receive_own_messages and bus.preserve_timestamps
+        bus.send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False, timestamp=12.5))
+        msg = bus.recv(1.0)
+        assert msg.arbitration_id == 0x123 and msg.timestamp == 12.5
+    finally:
+        bus.shutdown()
+
+
+# ---- A6: plots of a cut log ---------------------------------------------------------------------
+
+def test_a6_a_cut_log_plots_what_was_recovered(tmp_path, session_log):
+    cut = tmp_path / "cut.mcap"
+    data = session_log.read_bytes()
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    r = hil("analyze", cut, "--plot", tmp_path / "plots")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "plots" / "session.png").stat().st_size > 0
+    assert "file was cut short" in r.stdout
+
+
+@pytest.mark.parametrize("size", [9, 100, 600, 2000, 0.1])
+def test_a6_a_log_cut_before_any_complete_trial_says_so(tmp_path, session_log, size):
+    cut = tmp_path / "cut.mcap"
+    data = session_log.read_bytes()
+    cut.write_bytes(data[: int(size if size >= 1 else len(data) * size)])
+    r = hil("analyze", cut, "--plot", tmp_path / "plots")
+    one_line_error(r, f"{cut}: no complete trial to plot (the file was cut short: read ")
+    assert not (tmp_path / "plots").exists()
+
+
+def test_a6_compare_plot_of_cut_logs_says_so(tmp_path, session_log):
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(session_log.read_bytes()[:600])
+    one_line_error(hil("compare", cut, "--plot", tmp_path / "cmp.png"), "--plot", "no complete trial")
+
+
+# ---- A7 + A8: missing folders are made; --json - is stdout ---------------------------------------
+
+def test_a7_analyze_export_compare_create_missing_folders(tmp_path, session_log):
+    out = tmp_path / "new" / "deeper"
+    r = hil("analyze", session_log, "--json", out / "a" / "s.json", "--plot", out / "b" / "plots")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((out / "a" / "s.json").read_text())["accepted"] >= 1
+    assert (out / "b" / "plots" / "session.png").is_file()
+    r = hil("export", session_log, "--format", "asc", "--out", out / "c" / "x.asc")
+    assert r.returncode == 0 and (out / "c" / "x.asc").stat().st_size > 0, r.stderr
+    r = hil("compare", session_log, session_log, "--plot", out / "d" / "cmp.png")
+    assert r.returncode == 0 and (out / "d" / "cmp.png").is_file(), r.stderr
+
+
+def test_a7_an_output_folder_that_cannot_be_made_is_one_line(tmp_path, session_log):
+    blocker = tmp_path / "afile"
+    blocker.write_text("")
+    one_line_error(hil("analyze", session_log, "--json", blocker / "s.json"), "is a file, expected a folder")
+    one_line_error(hil("bench", "timing", "--repeats", "1", "--json", blocker / "t.json"),
+                   "is a file, expected a folder")
+
+
+def test_a8_analyze_json_to_stdout(session_log):
+    r = hil("analyze", session_log, "--json", "-")
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)          # stdout holds only the JSON; the report went to stderr
+    assert s["file"] == str(session_log) and len(s["trials"]) == 3
+    assert "step compute" in r.stderr
+
+
+def test_a7_a8_bench_timing_and_lqr(tmp_path):
+    r = hil("bench", "timing", "--repeats", "1", "--json", "-")
+    assert r.returncode == 0, r.stderr
+    assert "online_step_m3" in json.loads(r.stdout)["results"]
+    r = hil("bench", "timing", "--repeats", "1", "--json", tmp_path / "t" / "t.json")
+    assert r.returncode == 0 and "results" in json.loads((tmp_path / "t" / "t.json").read_text())
+    lqr = ["bench", "lqr", "--s-values", "0.1", "--n", "3", "--max-trials", "3", "--jobs", "1"]
+    r = hil(*lqr, "--json", "-", "--plot", tmp_path / "l" / "f.png")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["points"][0]["s"] == 0.1
+    assert (tmp_path / "l" / "f.png").is_file()
+    r = hil(*lqr, "--json", tmp_path / "m" / "f.json")
+    assert r.returncode == 0 and json.loads((tmp_path / "m" / "f.json").read_text())["points"]
+
+
+def test_a7_a8_bench_arm(tmp_path):
+    from can_bridge.settings import WireSettings
+
+    # the sessions may run side by side: a busy host must not fault the drives mid-test
+    patient = {"heartbeat_timeout_ms": 65535, "measure_timeout": 10.0}
+    sets = [a for k, v in patient.items() if k in WireSettings.field_names() for a in ("--set", f"wire.{k}={v}")]
+    r = hil("bench", "arm", "--trials", "1", "--no-rti", "--sensing", "ideal", "--set", "task.T=0.1", *sets,
+            "--out", tmp_path / "logs", "--json", "-", "--plot", tmp_path / "p" / "arm.png", timeout=600)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    assert {"HIL-OC", "FF", "FB", "ideal"} <= set(res["columns"]["ideal"])
+    assert (tmp_path / "p" / "arm.png").is_file()
+
+
+# ---- A9: an existing log is not overwritten silently -----------------------------------------------
+
+def test_a9_run_refuses_an_existing_name_unless_overwrite(tmp_path, virtual_bus):
+    cfg = short_config(tmp_path, virtual_bus, method={"max_trials": 1}, output={"name": "a"})
+    path = Session(cfg, out=quiet).run().path
+    before = path.read_bytes()
+    r = hil("run", "--set", "task.T=0.2", "--trials", "1", "--out", tmp_path, "--name", "a")
+    one_line_error(r, f"log {path} exists; use --overwrite to replace it")
+    assert path.read_bytes() == before
+    r = hil("run", "--set", "task.T=0.2", "--trials", "1", "--out", tmp_path, "--name", "a", "--overwrite")
+    assert r.returncode == 0, r.stderr
+    assert path.read_bytes() != before
+
+
+def test_a9_default_names_never_collide(tmp_path, virtual_bus):
+    cfg = short_config(tmp_path, virtual_bus, method={"max_trials": 1})
+    paths = {Session(cfg, out=quiet).run().path for _ in range(3)}   # within a second or two
+    assert len(paths) == 3 and all(p.is_file() for p in paths)
+
+
+# ---- A10: a refused rig leaves no file -------------------------------------------------------------
+
+@pytest.mark.parametrize("args", [["--bus", "nosuchinterface:x"], ["--bus", "virtual", "--no-plant"],
+                                  ["--bus", "socketcan:nosuchcan0"], ["--bus", "kvaser:0"]])
+def test_a10_a_refused_bus_leaves_no_log(tmp_path, args):
+    r = hil("run", *args, "--trials", "1", "--out", tmp_path / "logs", "--name", "x")
+    one_line_error(r)
+    assert not (tmp_path / "logs").exists() or not list((tmp_path / "logs").iterdir())
+
+
+def test_a10_a_failure_before_the_first_trial_removes_the_log(tmp_path, virtual_bus, monkeypatch):
+    import harness.session as session
+
+    real = session.build_method
+
+    def broken(*a, **k):
+        m = real(*a, **k)
+        def next_policy():
+            raise RuntimeError("no policy")
+        m.next_policy = next_policy
+        return m
+    monkeypatch.setattr(session, "build_method", broken)
+    cfg = short_config(tmp_path, virtual_bus, output={"name": "x"})
+    with pytest.raises(RuntimeError, match="no policy"):
+        Session(cfg, out=quiet).run()
+    assert not (tmp_path / "x.mcap").exists()
+
+
+# ---- A11 + A12: through a wrapper that holds the process open or breaks the plant -------------------
+
+# The wrappers wait for a file, not for stdin: reading stdin flushes stdout in CPython.
+WAIT = """
+import os, sys, time
+HOLD_DIR = sys.argv.pop(1)
+def wait(name):
+    while not os.path.exists(os.path.join(HOLD_DIR, name)):
+        time.sleep(0.01)
+"""
+
+HOLD = WAIT + textwrap.dedent("""
+    import harness.session as session
+    real = session.Session._one_trial
+    def one_trial(self, *a):
+        real(self, *a)
+        wait("go")               # held here until the test has read the trial's line
+    session.Session._one_trial = one_trial
+    from harness.cli import main
+    sys.exit(main(sys.argv[1:]))
+""")
+
+
+def test_a11_progress_lines_reach_a_pipe_while_the_session_runs(tmp_path, virtual_bus):
+    p, timer = held(["run", "--bus", virtual_bus, "--set", "task.T=0.2", "--trials", "2", "--out", tmp_path],
+                    tmp_path, HOLD)
+    try:
+        # the process is blocked after trial 0, so these lines can only come from a flush
+        assert p.stdout.readline().startswith("session ")
+        assert p.stdout.readline().startswith("trial   0 ")
+        assert p.poll() is None
+        (tmp_path / "go").touch()
+        out, err = p.communicate(timeout=120)
+    finally:
+        timer.cancel()
+        p.kill()
+    assert p.returncode == 0, err
+    assert "trial   1 " in out
+
+
+HOLD_BENCH = WAIT + textwrap.dedent("""
+    import harness.bench as bench
+    real = bench.lqr_point
+    calls = []
+    def point(a):
+        if calls:
+            wait("go")            # the second point waits until the first's progress was read
+        calls.append(a)
+        return real(a)
+    bench.lqr_point = point
+    from harness.cli import main
+    sys.exit(main(sys.argv[1:]))
+""")
+
+
+def test_a11_bench_progress_reaches_a_pipe_while_the_bench_runs(tmp_path):
+    p, timer = held(["bench", "lqr", "--s-values", "0.1,0.2", "--n", "3", "--max-trials", "3", "--jobs", "1"],
+                    tmp_path, HOLD_BENCH)
+    try:
+        line = p.stderr.readline()
+        while line and "1/2" not in line:    # numpy warnings may come first
+            line = p.stderr.readline()
+        assert "bench lqr" in line and "1/2" in line
+        assert p.poll() is None
+        (tmp_path / "go").touch()
+        out, err = p.communicate(timeout=120)
+    finally:
+        timer.cancel()
+        p.kill()
+    assert p.returncode == 0, err
+
+
+SILENT_PLANT = textwrap.dedent("""
+    import sys
+    import harness.session as session
+    real = session.run_trial
+    def run_trial(rig, *a):
+        rig.plant.close()        # the plant stops answering: the reset's SDO times out
+        return real(rig, *a)
+    session.run_trial = run_trial
+    from harness.cli import main
+    sys.exit(main(sys.argv[1:]))
+""")
+
+
+def test_a12_canopen_log_lines_do_not_leak_beside_the_error(tmp_path, virtual_bus):
+    script = tmp_path / "silent.py"
+    script.write_text(SILENT_PLANT)
+    args = ["run", "--bus", virtual_bus, "--set", "task.T=0.2", "--trials", "1", "--out", tmp_path,
+            "--name", "x"]
+    r = subprocess.run([sys.executable, str(script), *args], cwd=ROOT, capture_output=True, text=True,
+                       timeout=120)
+    one_line_error(r, "did not answer SDO")
+    assert (tmp_path / "x.mcap").is_file()       # a trial had started: its log is kept
+    r = subprocess.run([sys.executable, str(script), "-v", *args, "--overwrite"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "canopen.sdo.client" in r.stderr   # what -v shows, and the default hides

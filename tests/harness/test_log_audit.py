@@ -1,0 +1,147 @@
+"""A session log lets one audit the whole session: every frame (set-up, resets, heartbeats,
+odd frames) is in it on one clock, every message validates against its channel's schema,
+counters are per trial; on vcan0 the log equals an independent recording of the bus."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import jsonschema
+import pytest
+
+from can_bridge import codec, od
+from harness.analyze import open_log
+from harness.config import Config
+from harness.mcap_log import SCHEMAS
+from harness.session import Session
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def short(tmp_path, bus, name, **sections):
+    base = {"task": {"T": 0.2}, "method": {"max_trials": 2}, "output": {"dir": str(tmp_path), "name": name},
+            "wire": {"bus": bus}}
+    for k, v in sections.items():
+        base.setdefault(k, {}).update(v)
+    return Config().with_overrides(**base)
+
+
+def frames_of(log):
+    return [m for _, m in log.topic("/can/frame")]
+
+
+def test_setup_resets_heartbeats_and_odd_frames_are_in_the_log(tmp_path, virtual_bus):
+    stop = threading.Event()
+
+    def odd_frames():   # a remote frame and an error frame from a third node, now and then
+        bus = can.Bus(interface="virtual", channel=virtual_bus.split(":", 1)[1])
+        try:
+            while not stop.wait(0.05):
+                bus.send(can.Message(arbitration_id=0x181, is_remote_frame=True, dlc=4,
+                                     is_extended_id=False))
+        finally:
+            bus.shutdown()
+
+    t = threading.Thread(target=odd_frames, daemon=True)
+    t.start()
+    try:
+        res = Session(short(tmp_path, virtual_bus, "audit"), out=lambda *_: None).run()
+    finally:
+        stop.set()
+        t.join()
+    log = open_log(res.path)
+    frames = frames_of(log)
+    tx = [f for f in frames if f["dir"] == "tx"]
+    # the NMT start of every node, the bench configuration and a reset before every trial
+    assert {(f["id"], tuple(f["data"])) for f in tx if f["id"] == codec.NMT_ID} >= \
+        {(0, (codec.NMT_START, n)) for n in codec.DRIVE_NODES}
+    bench_sdo = [f for f in tx if f["id"] == codec.SDO_RX_BASE + codec.BENCH_NODE]
+    resets = [f for f in bench_sdo if f["data"][1:4] == [od.BENCH_COMMAND & 0xFF, od.BENCH_COMMAND >> 8, 0]]
+    assert sorted({f["trial"] for f in resets}) == [0, 1]
+    assert any(f["data"][1:3] == [od.BENCH_SETPOINT_TIMING & 0xFF, od.BENCH_SETPOINT_TIMING >> 8]
+               for f in bench_sdo)
+    # the watchdog configuration and the master's heartbeat
+    assert any(f["id"] == codec.SDO_RX_BASE + 1 and f["data"][1:3] == [0x16, 0x10] for f in tx)
+    assert sum(f["id"] == codec.MASTER_HEARTBEAT_ID for f in tx) >= 5
+    # odd frames keep their identity
+    odd = [f for f in frames if f.get("remote")]
+    assert odd and all(f["id"] == 0x181 and not f["extended"] and f["dir"] == "rx" for f in odd)
+    # the rig's shutdown after the last trial is there too (disable, truth stream off)
+    last = max(f["trial"] for f in frames)
+    assert last == 2 and any(f["trial"] == 2 for f in tx)
+
+
+def test_every_message_validates_one_clock_per_log_and_per_trial_counters(tmp_path, virtual_bus):
+    res = Session(short(tmp_path, virtual_bus, "schema"), out=lambda *_: None).run()
+    log = open_log(res.path)
+    validators = {t: jsonschema.Draft202012Validator(s) for t, s in SCHEMAS.items()}
+    n = 0
+    for topic, t_ns, raw in log.raw:
+        validators[topic].validate(json.loads(raw))
+        n += 1
+    assert n > 1000
+    for topic, msgs in log.messages.items():
+        times = [t for t, _ in msgs]
+        assert times == sorted(times), topic
+    # in file order too: each channel's log times never step back
+    last = {}
+    for topic, t_ns, _ in log.raw:
+        assert t_ns >= last.get(topic, 0), topic
+        last[topic] = t_ns
+    N = log.trials()[0]["summary"]["steps"]
+    for s in (m for _, m in log.topic("/trial/summary")):
+        tx = s["frames_tx"]
+        assert tx["sync"] == N + 1 and tx["rpdo"] == 3 * N
+        assert tx["total"] == tx["sync"] + tx["rpdo"] + 3     # + the disable RPDOs of this trial
+
+
+@pytest.mark.vcan
+def test_vcan_log_equals_an_independent_recording_of_the_bus(tmp_path, vcan_channel):
+    """python-can records vcan0 in its own process (large receive buffer) while a session
+    runs with its plant in another process; the log holds exactly those frames."""
+    rec_file = tmp_path / "bus.log"
+    recorder = subprocess.Popen(
+        [sys.executable, "-c", RECORDER, vcan_channel, str(rec_file)], cwd=ROOT,
+        stdout=subprocess.PIPE, text=True)
+    assert recorder.stdout.readline().strip() == "recording"
+    try:
+        res = Session(short(tmp_path, f"socketcan:{vcan_channel}", "vcan-audit"),
+                      out=lambda *_: None).run()
+        time.sleep(0.3)
+    finally:
+        recorder.terminate()
+        recorder.wait(10)
+    bus_frames = [tuple(json.loads(line)) for line in rec_file.read_text().splitlines()]
+    log = open_log(res.path)
+    logged = [(f["id"], tuple(f["data"])) for f in frames_of(log)]
+    # the session's own frames: from the controller's connect to its close; the plant's
+    # boot-up and the heartbeats before the controller opened its sockets are not its to log
+    seen = [(i, tuple(d)) for i, d in bus_frames]
+    first, lastf = logged[0], logged[-1]
+    start = seen.index(first)
+    end = len(seen) - 1 - seen[::-1].index(lastf)
+    window = seen[start:end + 1]
+    from collections import Counter
+    assert Counter(window) == Counter(logged), (len(window), len(logged))
+
+
+RECORDER = r"""
+import json, socket, sys
+import can
+bus = can.Bus(interface="socketcan", channel=sys.argv[1])
+bus.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 24)
+out = open(sys.argv[2], "w")
+print("recording", flush=True)
+import signal
+signal.signal(signal.SIGTERM, lambda *a: (out.flush(), sys.exit(0)))
+while True:
+    m = bus.recv(1.0)
+    if m is not None:
+        out.write(json.dumps([m.arbitration_id, list(m.data)]) + "\n")
+"""
