@@ -35,7 +35,7 @@ import numpy as np
 from controller.boxqp import BoxQP, QPError
 from controller.direct import condense
 from controller.hiloc import OnlineStep, OpenLoop
-from controller.method import TrialOutcome
+from controller.method import OneTrialMethod
 from controller.riccati_qp import RiccatiBoxQP
 from controller.rti import RTIMPC, RTIPolicy, gauss_newton_qp  # noqa: F401 (RTI lives in controller.rti)
 from controller.sweep import Linearization, SweepData
@@ -193,28 +193,7 @@ def algorithm1(problem, model, U0: np.ndarray | None = None, hessian: str = "ddp
     return Alg1Result(U, X, cost, it, status, final, recoveries, costs, residual, reason)
 
 
-class _OneTrial:
-    """Shared bookkeeping of the one-trial methods."""
-
-    name = "?"
-    reference = None   # the policy is no update around a measured reference
-
-    def __init__(self, problem):
-        self.problem = problem
-        self.done = False
-        self.reason = ""
-        self.outcomes: list[TrialOutcome] = []
-
-    def finish_trial(self, X, U, cost=None) -> TrialOutcome:
-        X, U = self.problem.check_trajectory(X, U, "measured trial")
-        cost = self.problem.cost(X, U) if cost is None else float(cost)
-        out = TrialOutcome(0, cost, 1.0, True, 0.0, 0.0)
-        self.outcomes.append(out)
-        self.done, self.reason = True, "one trial"
-        return out
-
-
-class FF(_OneTrial):
+class FF(OneTrialMethod):
     name = "FF"
 
     def __init__(self, problem, solution: Alg1Result):
@@ -225,7 +204,7 @@ class FF(_OneTrial):
         return OpenLoop(self.solution.U)
 
 
-class FB(_OneTrial):
+class FB(OneTrialMethod):
     name = "FB"
 
     def __init__(self, problem, solution: Alg1Result):
@@ -287,7 +266,7 @@ class LinearMPCPolicy:
         return z[: self.problem.m]
 
 
-class LinearMPC(_OneTrial):
+class LinearMPC(OneTrialMethod):
     def __init__(self, problem, Ad, Bd, horizon: int):
         super().__init__(problem)
         self.name = f"MPC({horizon})"

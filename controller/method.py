@@ -88,3 +88,24 @@ class LearningMethod(Protocol):
 
     model_reports: list[dict]
     learner: object   # .save(path): the learned model as a params file
+
+
+class OneTrialMethod:
+    """Bookkeeping of the methods that run one trial and are done (FF, FB, MPC, RTI)."""
+
+    name = "?"
+    reference = None   # the policy is no update around a measured reference
+
+    def __init__(self, problem):
+        self.problem = problem
+        self.done = False
+        self.reason = ""
+        self.outcomes: list[TrialOutcome] = []
+
+    def finish_trial(self, X, U, cost=None) -> TrialOutcome:
+        X, U = self.problem.check_trajectory(X, U, "measured trial")
+        cost = self.problem.cost(X, U) if cost is None else float(cost)
+        out = TrialOutcome(0, cost, 1.0, True, 0.0, 0.0)
+        self.outcomes.append(out)
+        self.done, self.reason = True, "one trial"
+        return out

@@ -35,7 +35,7 @@ import time
 import numpy as np
 
 from controller.boxqp import QPError
-from controller.method import TrialOutcome
+from controller.method import OneTrialMethod
 from controller.problem import ArmDiscreteModel, LinearModel
 from controller.riccati_qp import LQP, RiccatiBoxQP
 
@@ -200,33 +200,24 @@ class RTIPolicy:
         return np.clip(u, p.lo, p.hi)
 
 
-class RTIMPC:
+class RTIMPC(OneTrialMethod):
     """The RTI-MPC baseline as a one-trial Method (the initial guess: Algorithm 1's
     solution). `hessian` is accepted for the harness's call and not used: the RTI's QP
     has the Gauss-Newton Hessian (controller.riccati_qp)."""
 
     name = "RTI"
-    reference = None
 
     def __init__(self, problem, model, U_init: np.ndarray, every: int = 1, hessian: str = "ddp",
                  horizon: int = 0, between: str = "feedback"):
-        self.problem, self.model = problem, model
+        super().__init__(problem)
+        self.model = model
         self.U_init = np.asarray(U_init, float)
         self.every, self.horizon, self.between = every, horizon, between
         self.hessian = hessian
-        self.done, self.reason = False, ""
-        self.outcomes: list[TrialOutcome] = []
         self.policy: RTIPolicy | None = None
+        # settings refused now, not at the first trial (a throwaway policy checks them)
         RTIPolicy(problem, model, self.U_init, every, horizon, between, X_init=np.zeros((problem.N + 1, problem.n)))
 
     def next_policy(self) -> RTIPolicy:
         self.policy = RTIPolicy(self.problem, self.model, self.U_init, self.every, self.horizon, self.between)
         return self.policy
-
-    def finish_trial(self, X, U, cost=None) -> TrialOutcome:
-        X, U = self.problem.check_trajectory(X, U, "measured trial")
-        cost = self.problem.cost(X, U) if cost is None else float(cost)
-        out = TrialOutcome(0, cost, 1.0, True, 0.0, 0.0)
-        self.outcomes.append(out)
-        self.done, self.reason = True, "one trial"
-        return out

@@ -16,7 +16,7 @@ import pytest
 from hypothesis import settings
 
 # The same examples on every run: CI must not turn red on a machine's luck.
-settings.register_profile("hil", derandomize=True, deadline=None)
+settings.register_profile("hil", derandomize=True, deadline=None, database=None)
 settings.load_profile("hil")
 
 _VCAN = os.environ.get("HIL_VCAN", "vcan0")
