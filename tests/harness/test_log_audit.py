@@ -135,7 +135,10 @@ RECORDER = r"""
 import json, socket, sys
 import can
 bus = can.Bus(interface="socketcan", channel=sys.argv[1])
-bus.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 24)
+try:   # beyond rmem_max needs SO_RCVBUFFORCE (root): a recorder must lose nothing
+    bus.socket.setsockopt(socket.SOL_SOCKET, 33, 1 << 25)
+except OSError:
+    bus.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 25)
 out = open(sys.argv[2], "w")
 print("recording", flush=True)
 import signal
