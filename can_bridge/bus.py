@@ -222,11 +222,14 @@ def vcan_available(channel: str = "vcan0") -> bool:
 
 
 # ---------------------------------------------------------------------------- virtual bus
-class _Queue(queue.Queue):
-    """Receive queue of a filtered virtual bus: knows what its owner accepts."""
+class _Queue(queue.SimpleQueue):
+    """Receive queue of a filtered virtual bus: knows what its owner accepts. Unbounded
+    (rx_queue_size is refused) and C-implemented: a put and a get cost ~0.1 us, a
+    queue.Queue's ~1.2 us, at about 13 frames per lockstep step."""
 
     accept: Optional[frozenset] = None       # exact standard IDs, or None (see masks)
     masks: Optional[list] = None              # [(id, mask, extended)] for general filters
+    on_put: Optional[Callable[[], None]] = None   # see VirtualBus.deliver_in_sender
 
     def accepts(self, arb_id: int, extended: bool = False) -> bool:
         if self.accept is not None:
@@ -239,6 +242,13 @@ class _Queue(queue.Queue):
         return False
 
 
+_routes_generation = [0]   # bumped when one of our buses joins, leaves or changes filters
+
+
+def _bump_routes() -> None:
+    _routes_generation[0] += 1
+
+
 class VirtualBus(_PyCanVirtualBus):
     """python-can's in-process virtual bus with kernel-like filtering: a frame is
     delivered only to the buses whose filters accept it (python-can's own virtual
@@ -249,9 +259,17 @@ class VirtualBus(_PyCanVirtualBus):
         super().__init__(channel=channel, **kwargs)
         with can.interfaces.virtual.channels_lock:
             self.channel.remove(self.queue)
-            self.queue = _Queue(self.queue.maxsize)
+            self.queue = _Queue()
             self.channel.append(self.queue)
+            _bump_routes()
+        self._route_key = None
+        self._routes: dict = {}
         self._apply_filters(self._filters)
+
+    def shutdown(self) -> None:
+        with can.interfaces.virtual.channels_lock:
+            super().shutdown()
+            _bump_routes()
 
     def _apply_filters(self, filters) -> None:  # called by BusABC.set_filters
         q = getattr(self, "queue", None)
@@ -267,27 +285,66 @@ class VirtualBus(_PyCanVirtualBus):
             q.masks = [(f["can_id"], f["can_mask"], bool(f.get("extended", False)))
                        for f in filters]
         self._is_filtered = True
+        _bump_routes()
+
+    def _route(self, arb_id: int):
+        """(queues that accept a standard data frame `arb_id`, their in-sender handlers),
+        or None when a plain python-can VirtualBus shares the channel (no caching then)."""
+        queues, direct = [], []
+        for q in self.channel:
+            if q is self.queue and not self.receive_own_messages:
+                continue
+            if not isinstance(q, _Queue):
+                return None
+            if q.accepts(arb_id):
+                queues.append(q)
+                if q.on_put is not None:
+                    direct.append(q.on_put)
+        return tuple(queues), tuple(direct)
 
     def send_raw(self, arb_id: int, data: bytes) -> None:
         self._check_if_open()
         ts = time.time()
+        # the hot path: who receives `arb_id`, cached until a bus joins, leaves or refilters
+        key = (_routes_generation[0], len(self.channel))
+        if key != self._route_key:
+            self._routes, self._route_key = {}, key
+        route = self._routes.get(arb_id)
+        if route is None:
+            route = self._route(arb_id)
+            if route is not None:
+                self._routes[arb_id] = route
+        if route is not None:
+            item = (arb_id, data, ts)
+            for q in route[0]:
+                q.put(item)
+            for handler in route[1]:   # after every bus has the frame (see below)
+                handler()
+            return
         item = None
+        direct = None
         for q in self.channel:
             if q is self.queue and not self.receive_own_messages:
                 continue
             if isinstance(q, _Queue):
                 if q.accepts(arb_id):
                     q.put((arb_id, data, ts))
+                    if q.on_put is not None:
+                        direct = (direct or []) + [q.on_put]
             else:
                 if item is None:
                     item = can.Message(timestamp=ts, arbitration_id=arb_id, data=data,
                                        is_extended_id=False, channel=self.channel_id)
                 q.put(item)
+        if direct is not None:   # after every bus has the frame: no one sees an answer first
+            for handler in direct:
+                handler()
 
     def send(self, msg: can.Message, timeout: Optional[float] = None) -> None:
         self._check_if_open()
         ts = msg.timestamp if self.preserve_timestamps else time.time()
         data = bytes(msg.data)
+        direct = None
         for q in self.channel:
             if q is self.queue and not self.receive_own_messages:
                 continue
@@ -296,6 +353,8 @@ class VirtualBus(_PyCanVirtualBus):
                     continue
                 if not msg.is_extended_id and not msg.is_remote_frame and not msg.is_error_frame:
                     q.put((msg.arbitration_id, data, ts))
+                    if q.on_put is not None:
+                        direct = (direct or []) + [q.on_put]
                     continue
             copy = can.Message(timestamp=ts, arbitration_id=msg.arbitration_id, data=data,
                                is_extended_id=msg.is_extended_id,
@@ -303,6 +362,20 @@ class VirtualBus(_PyCanVirtualBus):
                                is_error_frame=msg.is_error_frame, dlc=msg.dlc,
                                channel=self.channel_id, is_rx=q is not self.queue)
             q.put(copy)
+            if isinstance(q, _Queue) and q.on_put is not None:
+                direct = (direct or []) + [q.on_put]
+        if direct is not None:
+            for handler in direct:
+                handler()
+
+    def deliver_in_sender(self, handler: Optional[Callable[[], None]]) -> None:
+        """After a frame is queued for this bus, call `handler()` in the sending thread
+        (None: back to waking a receiver). In lockstep the stand-in plant consumes its
+        frames this way: the controller's SYNC burst is answered before its send returns,
+        and no thread has to wake and win the interpreter lock for it (two hand-overs
+        per step, ~50 us each on this machine)."""
+        self.queue.on_put = handler
+        _bump_routes()
 
     def _get(self, timeout: Optional[float]):
         """Next accepted item (tuple or Message) or None on timeout."""
@@ -312,6 +385,8 @@ class VirtualBus(_PyCanVirtualBus):
                 if timeout is None:
                     item = q.get()
                 elif timeout <= 0:
+                    if q.empty():     # the common end of a drain: no exception raised
+                        return None
                     item = q.get_nowait()
                 else:
                     item = q.get(timeout=timeout)

@@ -135,6 +135,11 @@ class Drive402:
                 sw |= SW_INTERNAL_LIMIT
         return sw
 
+    def holds(self, cw: int) -> bool:
+        """True if `cw` changes nothing: the enable operation a CST master sends every
+        cycle while enabled (the plant's per-RPDO fast path)."""
+        return cw == CW_ENABLE_OPERATION and self.state == State.OPERATION_ENABLED and not self._bit7
+
     def controlword(self, cw: int) -> list[int]:
         """Apply one controlword; returns the transitions taken ([] if none)."""
         rising7 = bool(cw & 0x80) and not self._bit7

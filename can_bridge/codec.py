@@ -260,6 +260,13 @@ def encode_encoder(word: int, counter: int) -> bytes:
     return _U32.pack(word | (counter << 24))
 
 
+def encoder_frame(angle: int, counter: int) -> bytes:
+    """encode_encoder(ssi_word(angle), counter) of a good reading (OCF set, no alarm), for
+    an angle already reduced to 0..4095 and a counter 0..255: the stand-in's per-SYNC path."""
+    w17 = (angle << 5) | OCF >> 1
+    return _U32.pack(((w17 << 1) | (w17.bit_count() & 1)) | (counter << 24))
+
+
 class EncoderReading(NamedTuple):
     angle: int      # counts 0..4095
     status: int     # OCF|COF|LIN|MAG_INC|MAG_DEC bits as in the word, | PARITY_ERROR
@@ -269,14 +276,20 @@ class EncoderReading(NamedTuple):
 
 def decode_encoder(data: bytes) -> EncoderReading:
     _length("encoder", data, 4)
+    return EncoderReading(*encoder_fields(data))
+
+
+def encoder_fields(data: bytes) -> tuple[int, int, bool, int]:
+    """decode_encoder's (angle, status, valid, counter) as a plain tuple, for a frame whose
+    length the caller has checked (4): the controller's per-SYNC path. Valid: even parity,
+    OCF set, COF and LIN clear."""
     (v,) = _U32.unpack(data)
     word = v & WORD_MASK
     status = word & STATUS_MASK
     parity_ok = word.bit_count() & 1 == 0
     if not parity_ok:
         status |= PARITY_ERROR
-    valid = parity_ok and (word & (OCF | COF | LIN)) == OCF
-    return EncoderReading((word >> 6) & 0xFFF, status, valid, v >> 24)
+    return (word >> 6) & 0xFFF, status, parity_ok and (word & (OCF | COF | LIN)) == OCF, v >> 24
 
 
 def angle_to_counts(q: float, offset: float = 0.0) -> int:

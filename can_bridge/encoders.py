@@ -43,7 +43,7 @@ class Encoders:
             qi = q[i] + (self.rng.gauss(0.0, noise) if noise > 0.0 else 0.0)
             angle = codec.angle_to_counts(qi, offs[i])
             if hook is None:
-                out.append(codec.encode_encoder(codec.ssi_word(angle), counter))
+                out.append(codec.encoder_frame(angle, counter))
                 continue
             s = hook(k, EncoderSample(i, angle, counter))
             if s is None or not s.send:

@@ -736,16 +736,12 @@ class FaultLayer:
 
     # ---- plant kill (from the port, at a SYNC)
     def kill(self, a: _Active) -> None:
-        self.record(a, "kill", detail="plant process SIGKILLed" if _main_thread()
-                    else "plant thread stopped")
-        if _main_thread():     # a `hil plant` child serving in its main thread
+        child = self.node.in_foreground   # a `hil plant` child serving in its main thread
+        self.record(a, "kill", detail="plant process SIGKILLed" if child else "plant stopped")
+        if child:
             self.recorder.close()
             os.kill(os.getpid(), signal.SIGKILL)
-        self.node._stop.set()
-
-
-def _main_thread() -> bool:
-    return threading.current_thread() is threading.main_thread()
+        self.node._stop.set()     # in-process: the plant answers nothing more
 
 
 class _FaultyPlant:

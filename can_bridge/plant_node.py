@@ -221,6 +221,10 @@ class PlantNode(PlantServices, CanNode):
         self._emcy_queue: list[tuple[int, int, int, bytes]] = []
         self._counter = 0           # of the last SYNC (a SYNC without one counts on from it)
         self._enc_frames: list = [None, None, None]   # the encoder frames of the last SYNC
+        self._rpdo_index = {fid: i for i, fid in enumerate(codec.DRIVE_RPDO_IDS)}
+        self._in_sender = False
+        self.in_foreground = False    # serve_forever: the process is the plant (hil plant)
+        self._pump_lock = threading.RLock()
         hot_ids = (codec.SYNC_ID,) + codec.DRIVE_RPDO_IDS
         svc_ids = ((codec.NMT_ID, codec.MASTER_HEARTBEAT_ID)   # every node has an SDO server
                    + tuple(codec.SDO_RX_BASE + n for n in codec.ALL_NODES))
@@ -367,7 +371,9 @@ class PlantNode(PlantServices, CanNode):
     def _on_sync(self, counter: int) -> None:
         drives = self.drives
         with self._lock:
-            self._sync_armed = any(d.sm.state == State.OPERATION_ENABLED for d in drives)
+            enabled = State.OPERATION_ENABLED
+            self._sync_armed = (drives[0].sm.state == enabled or drives[1].sm.state == enabled
+                                or drives[2].sm.state == enabled)
             self._last_sync = time.monotonic()
             ideal = self.setpoint_timing == SetpointTiming.IDEAL
             tau = [0.0, 0.0, 0.0]
@@ -407,28 +413,31 @@ class PlantNode(PlantServices, CanNode):
                 self._k += 1
             self._tau = tuple(tau)
             x = self.x
+            xl = x.tolist()     # Python floats: the per-joint arithmetic below is scalar
             k = self._k
             # order on the wire: encoders, bench truth, drive TPDOs (the drives' frames
             # close the burst; the controller uses that to spot a lost encoder reading)
             frames: list[tuple[int, Optional[bytes]]] = []
             nmt = self.nmt_state
-            enc = self._enc_frames = self.encoders.frames(k, (x[0], x[1], x[2]), counter)
+            op = codec.NMT_OPERATIONAL
+            enc = self._enc_frames = self.encoders.frames(k, xl, counter)
             for i, n in enumerate(codec.ENCODER_NODES):
-                if nmt[n] == codec.NMT_OPERATIONAL and enc[i] is not None:
+                if nmt[n] == op and enc[i] is not None:
                     frames.append((codec.ENCODER_IDS[i], enc[i]))
-            if self.truth_stream and nmt[codec.BENCH_NODE] == codec.NMT_OPERATIONAL:
+            if self.truth_stream and nmt[codec.BENCH_NODE] == op:
                 for i in range(3):
-                    frames.append((codec.TRUTH_IDS[i], codec.encode_truth(x[i], x[3 + i])))
+                    frames.append((codec.TRUTH_IDS[i], codec.encode_truth(xl[i], xl[3 + i])))
             for i, n in enumerate(codec.DRIVE_NODES):
                 d = drives[i]
-                if nmt[n] == codec.NMT_OPERATIONAL and d.tpdo.valid:
+                if nmt[n] == op and d.tpdo.valid:
                     frames.append((codec.DRIVE_TPDO_IDS[i],
                                    codec.encode_tpdo(d.sm.statusword(), d.applied)))
             self._arm_watchdogs()
-            step = PlantStep(k, counter, self.plant.time, x.copy(), self._tau)
+            callbacks = self.step_callbacks
+            step = PlantStep(k, counter, self.plant.time, x.copy(), self._tau) if callbacks else None
         self.port.send_many(frames)
         self.stats["tx"] += len(frames)
-        for cb in self.step_callbacks:
+        for cb in callbacks:
             cb(step)
         if self._emcy_queue:
             self._flush_emcy()
@@ -443,7 +452,8 @@ class PlantNode(PlantServices, CanNode):
             if self.nmt_state[codec.DRIVE_NODES[i]] != codec.NMT_OPERATIONAL or not d.rpdo.valid:
                 self.stats["rpdo_ignored"] += 1
                 return
-            self._controlword(i, cw)
+            if not d.sm.holds(cw):
+                self._controlword(i, cw)
             d.rpdo_rx += 1
             self.stats["rpdo"] += 1
             if d.sm.state == State.OPERATION_ENABLED:
@@ -458,14 +468,53 @@ class PlantNode(PlantServices, CanNode):
         if len(self.errors) < 100:
             self.errors.append(why)
 
+    def _handle(self, fid: int, data: bytes) -> None:
+        """One frame of the hot path (SYNC or RPDO1)."""
+        if fid == codec.SYNC_ID:
+            if len(data) == 1:
+                self._counter = data[0]
+            elif not data:          # CiA 301 SYNC without a counter: count on
+                self._counter = self._counter % codec.SYNC_COUNTER_MAX + 1
+            else:
+                self._bad(f"SYNC: {len(data)} data bytes, expected 0 or 1")
+                return
+            self._on_sync(self._counter)
+        elif fid in self._rpdo_index:
+            self._on_rpdo(self._rpdo_index[fid], data)
+        elif fid == canbus.ERROR_FRAME:
+            self.stats["error_frames"] += 1
+        else:
+            self._bad(f"CAN frame 0x{fid:03X}: not consumed by the plant")
+
+    def _pump(self) -> None:
+        """Handle everything queued on the hot path, in the calling thread (in-sender
+        delivery, see start)."""
+        if self._stop.is_set():
+            return      # a stopped (killed) plant answers nothing
+        with self._pump_lock:
+            recv = self.port.recv
+            while True:
+                r = recv(0.0)
+                if r is None:
+                    return
+                self._handle(*r)
+
     def _loop(self) -> None:
         recv = self.port.recv
-        sync_id = codec.SYNC_ID
-        rpdo = {fid: i for i, fid in enumerate(codec.DRIVE_RPDO_IDS)}
         now = time.monotonic
+        in_sender = self._in_sender
         try:
             while not self._stop.is_set():
                 t = now()
+                if in_sender:    # frames are handled by their senders: only the watchdogs
+                    if t < self._wd_at:
+                        self._stop.wait(min(_POLL, self._wd_at - t))
+                        continue
+                    with self._pump_lock:   # what is queued first, as below
+                        self._pump()
+                        if now() >= self._wd_at:
+                            self._watchdog(now())
+                    continue
                 if t >= self._wd_at:
                     # past a deadline: first what is queued (this thread may have been off
                     # the CPU while SYNC arrived); only an empty queue is a loss
@@ -477,22 +526,7 @@ class PlantNode(PlantServices, CanNode):
                     r = recv(min(_POLL, self._wd_at - t))
                     if r is None:
                         continue
-                fid, data = r
-                if fid == sync_id:
-                    if len(data) == 1:
-                        self._counter = data[0]
-                    elif not data:          # CiA 301 SYNC without a counter: count on
-                        self._counter = self._counter % codec.SYNC_COUNTER_MAX + 1
-                    else:
-                        self._bad(f"SYNC: {len(data)} data bytes, expected 0 or 1")
-                        continue
-                    self._on_sync(self._counter)
-                elif fid in rpdo:
-                    self._on_rpdo(rpdo[fid], data)
-                elif fid == canbus.ERROR_FRAME:
-                    self.stats["error_frames"] += 1
-                else:
-                    self._bad(f"CAN frame 0x{fid:03X}: not consumed by the plant")
+                self._handle(*r)
         except Exception as exc:   # never die silently: record, make the drives safe
             log.exception("plant node loop failed")
             self.errors.append(f"plant loop failed: {type(exc).__name__}: {exc}")
@@ -503,16 +537,24 @@ class PlantNode(PlantServices, CanNode):
             raise
 
     # ------------------------------------------------------------------ lifetime
-    def start(self) -> "PlantNode":
-        """Run the hot loop in a daemon thread (in-process use)."""
+    def start(self, in_sender: bool = False) -> "PlantNode":
+        """Run the hot loop in a daemon thread (in-process use). `in_sender` (virtual bus
+        only; lockstep): SYNC and RPDO1 frames are handled in the thread that sends them,
+        so a lockstep step costs no thread hand-over; the thread keeps the watchdogs."""
         if self._thread is not None:
             raise RuntimeError("plant node already started")
+        if in_sender:
+            if not isinstance(self._hot_bus, canbus.VirtualBus):
+                raise UserError(f"plant on {self.spec.text}: in-sender delivery needs the virtual bus")
+            self._in_sender = True
+            self._hot_bus.deliver_in_sender(self._pump)
         self._thread = threading.Thread(target=self._loop, name="plant-node", daemon=True)
         self._thread.start()
         return self
 
     def serve_forever(self) -> None:
         """Run the hot loop in this thread until stop() (e.g. from a signal handler)."""
+        self.in_foreground = True
         self._loop()
 
     def stop(self) -> None:

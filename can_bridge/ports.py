@@ -38,14 +38,27 @@ class Port:
         self.rx = 0
         self.error_frames = 0
 
+    @property
+    def on_frame(self) -> Optional[FrameHook]:
+        return self._hook
+
+    @on_frame.setter
+    def on_frame(self, hook: Optional[FrameHook]) -> None:
+        # a hook with raw(direction, id, data) gets standard data frames without a
+        # can.Message being built (~2 us a frame, ~13 frames a step)
+        self._hook = hook
+        self._raw = getattr(hook, "raw", None)
+
     # subclasses implement _send(id, data) and _recv(timeout) -> (id, data, ts) | None, where
     # a frame that is not a standard data frame comes as (ERROR_FRAME, its can.Message, ts)
     def send(self, arb_id: int, data: bytes) -> None:
         self._send(arb_id, data)
         self.tx += 1
-        if self.on_frame is not None:
-            self.on_frame(can.Message(timestamp=time.time(), arbitration_id=arb_id, data=data,
-                                      is_extended_id=False, is_rx=False), "tx")
+        if self._raw is not None:
+            self._raw("tx", arb_id, data)
+        elif self._hook is not None:
+            self._hook(can.Message(timestamp=time.time(), arbitration_id=arb_id, data=data,
+                                   is_extended_id=False, is_rx=False), "tx")
 
     def send_many(self, frames) -> None:
         """Send [(id, data), ...] in order (one syscall on SocketCAN)."""
@@ -62,12 +75,14 @@ class Port:
         arb_id, data, ts = r
         if arb_id == ERROR_FRAME:   # rare: the frame as it was (id, flags), for the log
             self.error_frames += 1
-            if self.on_frame is not None:
-                self.on_frame(data, "rx")
+            if self._hook is not None:
+                self._hook(data, "rx")
             return arb_id, bytes(data.data)
-        if self.on_frame is not None:
-            self.on_frame(can.Message(timestamp=ts or time.time(), arbitration_id=arb_id,
-                                      data=data, is_extended_id=False, is_rx=True), "rx")
+        if self._raw is not None:
+            self._raw("rx", arb_id, data)
+        elif self._hook is not None:
+            self._hook(can.Message(timestamp=ts or time.time(), arbitration_id=arb_id,
+                                   data=data, is_extended_id=False, is_rx=True), "rx")
         return arb_id, data
 
     def drain(self) -> int:
@@ -221,11 +236,14 @@ class SocketcanPort(Port):
                 raise can.CanOperationError(f"sendmmsg: {os.strerror(err)}")
             done += r
         self.tx += n
-        if self.on_frame is not None:
+        if self._raw is not None:
+            for arb_id, data in frames:
+                self._raw("tx", arb_id, data)
+        elif self._hook is not None:
             ts = time.time()
             for arb_id, data in frames:
-                self.on_frame(can.Message(timestamp=ts, arbitration_id=arb_id, data=data,
-                                          is_extended_id=False, is_rx=False), "tx")
+                self._hook(can.Message(timestamp=ts, arbitration_id=arb_id, data=data,
+                                       is_extended_id=False, is_rx=False), "tx")
 
     def _recv(self, timeout):
         rx = self._rx

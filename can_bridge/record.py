@@ -59,7 +59,8 @@ class RunRecord:
     t_sync: np.ndarray         # (n+1,) SYNC j sent
     t_meas: np.ndarray         # (n+1,) answer to SYNC j complete (NaN: never)
     t_sent: np.ndarray         # (n,) setpoints of step j sent (NaN: not sent)
-    compute: np.ndarray        # (n,) policy wall time [s]
+    compute: np.ndarray        # (n,) answer complete -> setpoints ready: judge, estimate, policy [s]
+    policy: np.ndarray         # (n,) the policy call alone [s]
     slack: np.ndarray          # (n,) deadline - t_sent [s] (realtime; lockstep: NaN)
     miss: np.ndarray           # (n,) bool, deadline missed (realtime)
     miss_reason: np.ndarray    # (n,) uint8, a MissReason (0: no miss)
@@ -89,7 +90,7 @@ class RunRecord:
                    u_policy=np.full((n, 3), nan), u=np.full((n, 3), nan),
                    clamped=np.zeros((n, 3), dtype=bool),
                    t_sync=np.full(m, nan), t_meas=np.full(m, nan), t_sent=np.full(n, nan),
-                   compute=np.full(n, nan), slack=np.full(n, nan),
+                   compute=np.full(n, nan), policy=np.full(n, nan), slack=np.full(n, nan),
                    miss=np.zeros(n, dtype=bool), miss_reason=np.zeros(n, dtype=np.uint8),
                    measured=np.zeros(m, dtype=bool))
 

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Optional
 import numpy as np
 
 from can_bridge.bus import FrameHook, parse_spec
-from can_bridge.settings import PlantSettings, Scheduling, SetpointTiming, WireSettings
+from can_bridge.settings import PlantSettings, Scheduling, SetpointTiming, Timing, WireSettings
 from plants.errors import UserError
 from plants.params import X0
 
@@ -231,7 +231,9 @@ def open_rig(spec: RigSpec, on_frame: Optional[FrameHook] = None) -> Rig:
             from can_bridge.faults import rig_faults
             rig.faults, fault_log = rig_faults(spec, bus.is_virtual)
         if bus.is_virtual:
-            rig.plant = spec.plant_process(bus.text, truth_stream=False).node().start()
+            # lockstep: the stand-in answers in the controller's thread (no hand-over per step)
+            rig.plant = spec.plant_process(bus.text, truth_stream=False).node().start(
+                in_sender=w.timing == Timing.LOCKSTEP)
             if rig.faults is not None:
                 rig.faults.layer = rig.plant.faults
             if spec.truth:

@@ -30,7 +30,15 @@ from can_bridge.settings import Sensing, Timing
 from plants.params import TORQUE_LIMIT
 
 
+SW_OPERATION_ENABLED = 0x27   # the 0x6F-masked statusword of Operation enabled
+assert is_operation_enabled(SW_OPERATION_ENABLED) and not is_operation_enabled(0x23)
 RECENT = 10   # cycles a drive may hold a setpoint without RPDO (its RPDO watchdog's default)
+# Lockstep with an in-sender plant never blocks, and a thread waiting for the interpreter
+# lock is starved by short releases (a C call that drops it for microseconds resets the
+# waiter's switch timer): a 10 ms heartbeat thread went 100 ms without running. So the
+# loop sleeps YIELD_S every YIELD_EVERY of wall time, and the service threads run then.
+YIELD_EVERY = 5e-3
+YIELD_S = 50e-6
 
 
 class Abort(Exception):
@@ -70,11 +78,12 @@ def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, 
     T = node.period
     realtime = timing == Timing.REALTIME
     ideal = node.sensing == Sensing.IDEAL
+    ndarray = np.ndarray
     encoder_of = {fid: i for i, fid in enumerate(codec.ENCODER_IDS)}
     drive_of = {fid: i for i, fid in enumerate(codec.DRIVE_TPDO_IDS)}
     truth_of = {fid: i for i, fid in enumerate(codec.TRUTH_IDS)}
     rpdo_ids = codec.DRIVE_RPDO_IDS
-    decode_encoder, decode_tpdo, decode_truth = (codec.decode_encoder, codec.decode_tpdo,
+    encoder_fields, decode_tpdo, decode_truth = (codec.encoder_fields, codec.decode_tpdo,
                                                  codec.decode_truth)
 
     def bad_length(j, fid, data):   # off the hot path: only for malformed frames
@@ -100,6 +109,7 @@ def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, 
     recent = deque([(0, 0, 0)], maxlen=RECENT)  # ... at the last RECENT SYNCs
     t0 = now() + (2 * T if realtime else 0.0)
     rec.t0 = t0
+    next_yield = t0 + YIELD_EVERY
     for j in range(n + 1):
         c = j % codec.SYNC_COUNTER_MAX + 1
         if realtime:
@@ -113,6 +123,10 @@ def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, 
                 t_sync = now()
         else:
             t_sync = now()
+            if t_sync >= next_yield:
+                time.sleep(YIELD_S)
+                t_sync = now()
+                next_yield = t_sync + YIELD_EVERY
         if outbox:   # lockstep: this step's setpoints, then the SYNC, in one burst
             outbox.append((codec.SYNC_ID, bytes((c,))))
             send_many(outbox)
@@ -154,18 +168,18 @@ def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, 
                 if len(data) != 4:
                     bad_length(j, fid, data)
                     continue
-                e = decode_encoder(data)
-                if e.counter != c:
+                angle, status, ok, counter = encoder_fields(data)
+                if counter != c:
                     cnt["rx_stale"] += 1
                     continue
                 a.fresh = True
                 cnt["rx_encoder"] += 1
                 a.encoders |= 1 << i
-                a.counts[i] = e.angle
-                a.valid[i] = e.valid
-                enc_raw[j, i] = e.angle
-                enc_status[j, i] = e.status
-                enc_valid[j, i] = e.valid
+                a.counts[i] = angle
+                a.valid[i] = ok
+                enc_raw[j, i] = angle
+                enc_status[j, i] = status
+                enc_valid[j, i] = ok
                 continue
             i = drive_of.get(fid)
             if i is not None:
@@ -221,8 +235,8 @@ def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, 
         missed_run = 0
         rec.t_meas[j] = t_meas
         for k in range(3):
-            st = statusword[j, k]
-            if not is_operation_enabled(st):
+            st = int(statusword[j, k])
+            if st & 0x6F != SW_OPERATION_ENABLED:     # is_operation_enabled, inlined
                 if is_fault(st):
                     raise Abort(f"SYNC {j}: drive {k + 1} in Fault (statusword 0x{st:04X})",
                                 node=codec.DRIVE_NODES[k])
@@ -280,6 +294,7 @@ def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, 
             rec.miss[j], rec.miss_reason[j] = True, MissReason.ANSWER_LATE
             continue
         # ---- policy
+        t_call = now()
         try:
             u = policy(j, x)
         except Exception as exc:
@@ -288,8 +303,13 @@ def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, 
             raise Abort(f"step {j}: policy raised {type(exc).__name__}: {exc}") from None
         t_p = now()
         rec.compute[j] = t_p - t_meas
+        rec.policy[j] = t_p - t_call
         try:
-            u0, u1, u2 = (float(v) for v in np.asarray(u, dtype=float).reshape(3))
+            if type(u) is ndarray and u.shape == (3,):   # the common answer: no copy
+                u0, u1, u2 = u.tolist()
+                u0, u1, u2 = float(u0), float(u1), float(u2)
+            else:
+                u0, u1, u2 = (float(v) for v in np.asarray(u, dtype=float).reshape(3))
         except (TypeError, ValueError):
             raise Abort(f"step {j}: policy returned {u!r}, expected 3 torques") from None
         if not (math.isfinite(u0) and math.isfinite(u1) and math.isfinite(u2)):

@@ -94,7 +94,8 @@ class BoxQP:
         z, _, flag, _ = model.solve()
         if flag < 1:
             raise QPError(f"daqp failed with exit flag {flag}")
-        return np.clip(z, lo, hi, out=z)  # daqp meets bounds to its tolerance; the box is hard
+        # daqp meets bounds to its tolerance; the box is hard (np.clip's wrapper costs 2 us)
+        return np.minimum(np.maximum(z, lo, out=z), hi, out=z)
 
 
 def solve_box_qp(H: np.ndarray, f: np.ndarray, lo: np.ndarray, hi: np.ndarray,

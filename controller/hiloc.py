@@ -46,6 +46,7 @@ from enum import StrEnum
 import math
 
 import numpy as np
+from scipy.linalg import lapack
 
 from controller.boxqp import BoxQP, make_pd
 from controller.method import Hessian, TrialOutcome
@@ -158,44 +159,71 @@ class RiccatiSweep:
         A, B, U = self.A, self.B, self.U
         N, m = U.shape
         n = A.shape[1]
-        At, Bt = np.ascontiguousarray(_t(A)), np.ascontiguousarray(_t(B))
+        # one (n+m)-square Q per step: [A B]' P [A B] plus the stage Hessian, in 3 products
+        # (the loop is numpy-call bound: 4000 steps of 6x6 algebra)
+        AB = np.concatenate([A, B], axis=2)
+        ABt = np.ascontiguousarray(_t(AB))
+        L = np.empty((N, n + m, n + m))
+        L[:, :n, :n], L[:, n:, :n], L[:, n:, n:] = d.lxx, d.lux, d.luu
+        L[:, :n, n:] = _t(d.lux)
+        lg = np.concatenate([d.lx, d.lu], axis=1)
         lb, ub = prob.lo - U, prob.hi - U
         P = np.empty((N + 1, n, n))
         p = np.empty((N + 1, n))
         P[N], p[N] = self.phixx, self.phix
         H = np.empty((N, m, m))
+        Qx_all, Qxx_all = np.empty((N, n)), np.empty((N, n, n))
         lm = LocalModel(np.empty((N, n)), np.empty((N, m)), np.empty((N, n, n)),
                         np.empty((N, m, n)), np.empty((N, m, m)))
         qp = BoxQP(m)
-        eye = np.eye(m)
-        dv = np.zeros(2)
-        floor = (lambda M: floor_eigenvalues(M, self.h_floor)) if self.h_floor > 0 else (lambda M: M)
+        mu_eye = mu * np.eye(m)
+        rel = self.h_floor
+        dv0 = dv1 = 0.0
+        # LAPACK through scipy's thin wrappers: the same routines as np.linalg (potrf,
+        # syevd, gesv) at a quarter of the call overhead, which is what this loop pays
+        potrf, syevd, gesv = lapack.dpotrf, lapack.dsyevd, lapack.dgesv
         for k in range(N - 1, -1, -1):
-            Pn, pn = P[k + 1], p[k + 1]
-            PA, PB = Pn @ A[k], Pn @ B[k]
-            Qx = d.lx[k] + At[k] @ pn
-            Qu = d.lu[k] + Bt[k] @ pn
-            Qxx = d.lxx[k] + At[k] @ PA
-            Quu = make_pd(0.5 * (d.luu[k] + Bt[k] @ PB + (d.luu[k] + Bt[k] @ PB).T))
-            Qux = d.lux[k] + Bt[k] @ PA
-            Hk = floor(Quu + mu * eye) if mu > 0 else floor(Quu)
+            Q = L[k] + (ABt[k] @ P[k + 1]) @ AB[k]
+            q = lg[k] + ABt[k] @ p[k + 1]
+            Qxx, Qux, Qx, Qu = Q[:n, :n], Q[n:, :n], q[:n], q[n:]
+            S = Q[n:, n:]
+            Quu = 0.5 * (S + S.T)
+            if potrf(Quu)[1] != 0:     # make_pd: PD as it is, the common case
+                Quu = make_pd(Quu)
+            Hk = Quu + mu_eye if mu > 0 else Quu
+            if rel > 0:                # floor_eigenvalues of one matrix
+                w, V, info = syevd(Hk)
+                if info != 0:
+                    raise np.linalg.LinAlgError(f"step {k}: eigenvalues did not converge")
+                w = np.maximum(w, rel * w[-1])
+                Hk = (V * w) @ V.T
             # the full step at dx = 0 decides which controls the box clamps
-            du = -np.linalg.solve(Hk, Qu)
-            if np.all(du >= lb[k]) and np.all(du <= ub[k]):
-                Kf = -np.linalg.solve(Hk, Qux)
+            rhs = np.empty((m, n + 1))
+            rhs[:, 0], rhs[:, 1:] = Qu, Qux
+            sol, info = gesv(Hk, rhs)[2:]
+            if info != 0:
+                raise np.linalg.LinAlgError(f"step {k}: singular QP Hessian")
+            du = -sol[:, 0]
+            lbk, ubk = lb[k], ub[k]
+            if (du >= lbk).all() and (du <= ubk).all():
+                Kf = -sol[:, 1:]
             else:
-                du = qp.solve(Hk, Qu, lb[k], ub[k])
-                free = (du > lb[k]) & (du < ub[k])
+                du = qp.solve(Hk, Qu, lbk, ubk)
+                free = (du > lbk) & (du < ubk)
                 Kf = np.zeros((m, n))
                 if free.any():
                     Kf[free] = -np.linalg.solve(Hk[np.ix_(free, free)], Qux[free])
-            dv += (du @ Qu, 0.5 * du @ Quu @ du)
+            dv0 += du @ Qu
+            dv1 += 0.5 * du @ Quu @ du
             KQ = Kf.T @ Quu
             Pk = Qxx + KQ @ Kf + Kf.T @ Qux + Qux.T @ Kf
             P[k] = 0.5 * (Pk + Pk.T)
             p[k] = Qx + KQ @ du + Kf.T @ Qu + Qux.T @ du
             H[k] = Hk
-            lm.qx[k], lm.qu[k], lm.qxx[k], lm.qux[k], lm.quu[k] = Qx - p[k], Qu, Qxx - P[k], Qux, Quu
+            Qx_all[k], Qxx_all[k] = Qx, Qxx
+            lm.qu[k], lm.qux[k], lm.quu[k] = Qu, Qux, Quu
+        lm.qx[:], lm.qxx[:] = Qx_all - p[:-1], Qxx_all - P[:-1]
+        dv = np.array([dv0, dv1])
         self.expected = dv     # the full step's expected change: alpha dv[0] + alpha^2 dv[1]
         return SweepData(H, lm.qux, lm.qu, P, p), lm
 
@@ -225,6 +253,10 @@ class OnlineStep:
         self.dU = np.zeros_like(self.uref)   # the updates applied, for the next sweep and the log
         self.updates = self.dU
         self.qp = BoxQP(U.shape[1])
+        # the unconstrained step -H^-1 f is the QP's minimiser whenever it is inside the box
+        # (H is positive definite): one product instead of a QP solve on most steps
+        self.Hinv = np.ascontiguousarray(np.linalg.inv(self.H))
+        self._box = [list(zip(lo, hi)) for lo, hi in zip(self.lb.tolist(), self.ub.tolist())]
         self.rule = stop
         self.stop = False          # the runner may end the trial after this step
         self.stopped_at: int | None = None
@@ -236,7 +268,13 @@ class OnlineStep:
         s = dx @ dx
         if not s < math.inf:  # NaN or infinity in the measured state (one cheap test)
             raise ValueError(f"measured state at step {j}: expected finite values, got {x}")
-        du = self.qp.solve(self.H[j], self.aK[j] @ dx + self.ah[j], self.lb[j], self.ub[j])
+        f = self.aK[j] @ dx + self.ah[j]
+        du = self.Hinv[j] @ f
+        np.negative(du, out=du)
+        for v, (lo, hi) in zip(du.tolist(), self._box[j]):
+            if not lo <= v <= hi:      # a bound is active: the QP decides
+                du = self.qp.solve(self.H[j], f, self.lb[j], self.ub[j])
+                break
         self.dU[j] = du
         u = self.uref[j] + du
         if self.rule is not None and not self.stop and self.rule.record(j, x, u):

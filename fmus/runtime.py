@@ -171,8 +171,11 @@ class ArmFMU:
         vr = self._vr
         # Hot path: the C functions without argtypes, called with ready-made ctypes arguments,
         # which skips ctypes' per-call conversion (about half the overhead of FMPy's prototypes).
+        # PYFUNCTYPE: the call keeps the interpreter lock (a few us of C). Releasing and
+        # retaking it at every step resets the switch timer of any thread waiting for the
+        # lock, which then starves (a 10 ms heartbeat thread went 70 ms without running).
         dll = self.slave.dll
-        proto = ctypes.CFUNCTYPE(ctypes.c_int)
+        proto = ctypes.PYFUNCTYPE(ctypes.c_int)
         self._c_set, self._c_do, self._c_get = (proto((name, dll)) for name in
                                                 ("fmi3SetFloat64", "fmi3DoStep", "fmi3GetFloat64"))
         self._inst = ctypes.c_void_p(self.slave.component)

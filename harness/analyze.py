@@ -14,50 +14,99 @@ import io
 import json
 import math
 from pathlib import Path
+import struct
+from typing import NamedTuple
 import zlib
 
 import numpy as np
+from mcap.exceptions import EndOfFile
+from mcap.opcode import Opcode
 
+from harness.log_channels import (FLAG_ERROR, FLAG_TX, FRAME_DTYPE, TOPICS as BINARY, decode_fixed,
+                                  decode_frames, frame_dicts, layout)
 from plants.errors import UserError
+
+
+STEP_TOPIC, TRUTH_TOPIC, FRAMES_TOPIC = "/controller/step", "/plant/truth", "/can/frames"
 
 
 @dataclass
 class Log:
+    """A session log read in one streaming pass: the JSON topics as messages, the steps and
+    the ground truth as arrays per trial (rows of harness.log_channels' layouts), the CAN
+    frames only counted; `frames()` streams them again on demand, so memory grows with the
+    steps (~1 MB a trial), not with the frames."""
+
     path: Path
     metadata: dict = field(default_factory=dict)
     attachments: dict = field(default_factory=dict)
-    messages: dict = field(default_factory=dict)     # topic -> list of (log_time, dict), log-time order
-    raw: list = field(default_factory=list)          # (topic, log_time, bytes), file order
+    messages: dict = field(default_factory=dict)     # JSON topic -> list of (log_time, dict), log-time order
+    steps: dict = field(default_factory=dict)        # trial -> ControllerStep rows, by j
+    truth: dict = field(default_factory=dict)        # trial -> PlantTruth rows, by j
+    frame_counts: dict = field(default_factory=lambda: {"tx": 0, "rx": 0, "errors": 0})
+    frames_by_id: dict = field(default_factory=dict)  # CAN id -> frames
     truncated: bool = False                          # the file does not end with a whole MCAP footer
     recovered: str = ""                              # what was read, and where and why it stopped
+    schemas: dict = field(default_factory=dict)      # topic -> schema data (protobuf: FileDescriptorSet)
 
     def topic(self, name: str) -> list:
+        """(log_time, dict) of every message on `name`; the frames (/can/frames, or the
+        old name /can/frame) one dict per frame, streamed from the file."""
+        if name in (FRAMES_TOPIC, "/can/frame"):
+            return frame_dicts(self.frames())
+        if name in (STEP_TOPIC, TRUTH_TOPIC):
+            src = self.steps if name == STEP_TOPIC else self.truth
+            return [(int(t), _row_dict(r)) for rows in src.values() for t, r in zip(rows["_log_time"], rows)]
         return self.messages.get(name, [])
 
+    def frames(self, trial: int | None = None) -> np.ndarray:
+        """The CAN frames (rows of log_channels.FRAME_DTYPE, time order), of one trial or all."""
+        parts = [rows if trial is None else rows[rows["trial"] == trial]
+                 for rows in self.iter_frames()]
+        out = np.concatenate(parts) if parts else np.zeros(0, FRAME_DTYPE)
+        return out[np.argsort(out["t_ns"], kind="stable")]
+
+    def iter_frames(self):
+        """The frames chunk by chunk (a chunk is a trial or less), from the file."""
+        fds = self.schemas.get(FRAMES_TOPIC)
+        for batch in _stream(self.path, Log(self.path), topics={FRAMES_TOPIC}):
+            datas = [d for topic, _, d in batch if topic == FRAMES_TOPIC]
+            if datas:
+                yield decode_frames(datas, fds)
+
+    def raw_records(self):
+        """(topic, log_time, encoded message) of every message, in file order, from the file."""
+        for batch in _stream(self.path, Log(self.path)):
+            yield from batch
+
     def trials(self) -> list[dict]:
-        """Per trial: index, summary (or None), complete, X (N+1, 6), U (N, 3).
+        """Per trial: index, summary (or None), complete, X (N+1, 6), U (N, 3), steps (its
+        ControllerStep rows by j).
 
         Complete: the summary (written after all of the trial's frames, steps and truth, so
         in a cut file it is present only if they all are) and every step up to the final one.
         """
-        steps: dict[int, dict[int, dict]] = {}
-        for _, m in self.topic("/controller/step"):
-            steps.setdefault(m["trial"], {})[m["j"]] = m
         summaries = {m["trial"]: (t, m) for t, m in self.topic("/trial/summary")}
         out = []
-        for k in sorted(set(steps) | set(summaries)):
-            st = steps.get(k, {})
+        for k in sorted(set(self.steps) | set(summaries)):
+            st = self.steps.get(k, np.zeros(0, layout("ControllerStep")[0]))
             t_sum, summ = summaries.get(k, (None, None))
-            N = max(st) if st else 0
+            N = int(st["j"][-1]) if len(st) else 0
             complete = (summ is not None and not summ.get("aborted") and summ.get("cost") is not None
-                        and len(st) == N + 1 and st.get(N, {}).get("final", False))
+                        and len(st) == N + 1 and bool(np.array_equal(st["j"], np.arange(N + 1)))
+                        and bool(st["final"][-1]))
             X = U = None
             if complete:
-                X = np.array([st[j]["x"] for j in range(N + 1)], float)
-                U = np.array([st[j]["u_sent"] for j in range(N)], float)
+                X = np.array(st["x"], float)
+                U = np.array(st["u_sent"][:N], float)
             out.append({"trial": k, "summary": summ, "summary_t": t_sum, "complete": complete,
                         "X": X, "U": U, "steps": st})
         return out
+
+
+def _row_dict(r) -> dict:
+    return {k: (r[k].tolist() if r[k].ndim else r[k].item()) for k in r.dtype.names
+            if not k.startswith("_")}
 
 
 class _Corrupt(Exception):
@@ -82,22 +131,50 @@ def _decompress(chunk) -> bytes:
     return data
 
 
+class ChunkMessage(NamedTuple):
+    """A Message record of a chunk, as `_chunk_records` reads it."""
+    channel_id: int
+    log_time: int
+    data: bytes
+
+
+_RECORD_HEAD = struct.Struct("<BQ")          # opcode, body length (MCAP: every record)
+_MESSAGE_HEAD = struct.Struct("<HIQQ")       # channel id, sequence, log time, publish time
+_MESSAGE = 0x05
+
+
 def _chunk_records(chunk) -> list:
-    """The records in a chunk (schemas, channels, messages), all or none."""
+    """The records in a chunk (schemas, channels, messages), all or none. Messages, ~12000 a
+    trial, are read here straight from their fixed header (the MCAP spec's Message record);
+    mcap's record reader, at ~10 us a record, took most of `hil analyze`. Every other record
+    goes through mcap's reader."""
     from mcap.exceptions import EndOfFile
     from mcap.stream_reader import StreamReader
 
     data = _decompress(chunk)
-    bio = io.BytesIO(data)
-    out, end = [], 0
-    try:
-        for rec in StreamReader(bio, skip_magic=True, record_size_limit=len(data)).records:
+    out = []
+    pos, n = 0, len(data)
+    head, msg = _RECORD_HEAD.unpack_from, _MESSAGE_HEAD.unpack_from
+    while pos < n:
+        if pos + 9 > n:
+            raise _Corrupt(f"chunk content ends inside a record header at {pos} of {n} bytes")
+        op, length = head(data, pos)
+        end = pos + 9 + length
+        if end > n:
+            raise _Corrupt(f"chunk content ends inside a record at {pos} of {n} bytes")
+        if op == _MESSAGE:
+            if length < 22:
+                raise _Corrupt(f"a message record of {length} bytes")
+            channel, _, log_time, _ = msg(data, pos + 9)
+            out.append(ChunkMessage(channel, log_time, data[pos + 31:end]))
+        else:
+            try:
+                rec = next(StreamReader(io.BytesIO(data[pos:end]), skip_magic=True,
+                                        record_size_limit=end - pos).records)
+            except (EndOfFile, StopIteration):
+                raise _Corrupt(f"record at {pos} of the chunk does not read") from None
             out.append(rec)
-            end = bio.tell()
-    except EndOfFile:
-        pass        # a chunk's records simply end; a partial one is caught below
-    if end != len(data):
-        raise _Corrupt(f"chunk content ends inside a record at {end} of {len(data)} bytes")
+        pos = end
     return out
 
 
@@ -123,42 +200,84 @@ def _decode_json(datas: list[bytes], topics: list[str]) -> list:
     return out
 
 
-def open_log(path: str | Path) -> Log:
-    """Every complete record of an MCAP session log, in file order, from a file cut anywhere."""
-    from mcap.opcode import Opcode
-    from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Message, Metadata
+def _with_time(rows: np.ndarray, times: list) -> np.ndarray:
+    """Rows of a fixed layout with their log times in an extra `_log_time` column."""
+    dt = np.dtype(rows.dtype.descr + [("_log_time", "<i8")])
+    out = np.empty(len(rows), dt)
+    for k in rows.dtype.names:
+        out[k] = rows[k]
+    out["_log_time"] = times
+    return out
+
+
+# index records: for indexed readers (Foxglove); a stream reads every chunk anyway
+_INDEXES = {int(o) for o in (Opcode.MESSAGE_INDEX, Opcode.CHUNK_INDEX, Opcode.ATTACHMENT_INDEX,
+                             Opcode.METADATA_INDEX, Opcode.STATISTICS, Opcode.SUMMARY_OFFSET)}
+
+
+def _top_records(fh, size: int):
+    """The file's top-level records after the magic, parsed by mcap's reader one at a time,
+    except the index records, which are skipped unread (a 30-trial log has ~300000 message
+    index entries); a chunk comes whole (Chunk: decoded by the caller). Raises EndOfFile at
+    a cut; stops after the footer and the closing magic."""
     from mcap.stream_reader import StreamReader
 
-    p = Path(path)
-    if not p.is_file():
-        raise UserError(f"log not found: {p}")
-    log = Log(p)
+    while True:
+        head = fh.read(9)
+        if len(head) < 9:
+            raise EndOfFile()
+        op, length = _RECORD_HEAD.unpack(head)
+        if fh.tell() + length > size:
+            raise EndOfFile()       # a record longer than the rest of the file: cut inside it
+        if op in _INDEXES:
+            fh.seek(length, 1)
+            yield None          # read past: the caller's position moves on
+            continue
+        body = fh.read(length)
+        if len(body) < length:
+            raise EndOfFile()
+        yield next(StreamReader(io.BytesIO(head + body), skip_magic=True, emit_chunks=True,
+                                record_size_limit=max(length + 9, 1)).records)
+        if op == Opcode.FOOTER:
+            if fh.read(8) != b"\x89MCAP0\r\n":
+                raise EndOfFile()
+            return
+
+
+def _stream(p: Path, log: Log, topics: set | None = None):
+    """Batches of (topic, log_time, data) in file order, one per chunk (or top-level
+    record), each complete or not at all; metadata, attachments, schemas and how the
+    reading ended go to `log`. `topics`: only these (None: all)."""
+    from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
+
     size = p.stat().st_size
-    topics: dict[int, str] = {}           # channel id -> topic
+    topics_of: dict[int, str] = {}        # channel id -> topic
+    schemas: dict[int, bytes] = {}
     n_messages = 0
     good = 0                              # end of the last complete record
     reason = ""
     data_end = footer = False
 
     def take(recs):
-        """Add a batch of records (one chunk, or one top-level record): all or none."""
+        """A batch of records (one chunk, or one top-level record): all or none."""
         nonlocal n_messages
-        new_topics = dict(topics)
+        new_topics = dict(topics_of)
         batch = []
         for r in recs:
-            if isinstance(r, Channel):
+            if isinstance(r, Schema):
+                schemas[r.id] = r.data
+            elif isinstance(r, Channel):
                 new_topics[r.id] = r.topic
-            elif isinstance(r, Message):
+                log.schemas[r.topic] = schemas.get(r.schema_id, b"")
+            elif isinstance(r, (ChunkMessage, Message)):
                 topic = new_topics.get(r.channel_id)
                 if topic is None:
                     raise _Corrupt(f"message on unknown channel {r.channel_id}")
-                batch.append((topic, r.log_time, r.data))
-        decoded = _decode_json([data for _, _, data in batch], [topic for topic, _, _ in batch])
-        topics.update(new_topics)
-        for (topic, t, data), m in zip(batch, decoded):
-            log.raw.append((topic, t, data))
-            log.messages.setdefault(topic, []).append((t, m))
-        n_messages += len(batch)
+                if topics is None or topic in topics:
+                    batch.append((topic, r.log_time, r.data))
+                n_messages += 1
+        topics_of.update(new_topics)
+        return batch
 
     with open(p, "rb") as fh:
         head = fh.read(8)
@@ -166,16 +285,17 @@ def open_log(path: str | Path) -> Log:
             raise UserError(f"{p}: not an MCAP file")
         if head == b"\x89MCAP0\r\n":
             good = 8
-        fh.seek(0)
-        # emit_chunks: chunks are decoded here, all or none, with their CRC checked; a
-        # record longer than the file is a cut one, not a reason to allocate gigabytes
-        reader = StreamReader(fh, emit_chunks=True, record_size_limit=max(size, 1))
         try:
-            for rec in reader.records:
-                if isinstance(rec, Chunk):
-                    take(_chunk_records(rec))
-                elif isinstance(rec, (Channel, Message)):
-                    take([rec])
+            if good != 8:
+                raise EndOfFile()
+            for rec in _top_records(fh, size):
+                batch = None
+                if rec is None:
+                    pass
+                elif isinstance(rec, Chunk):
+                    batch = take(_chunk_records(rec))
+                elif isinstance(rec, (Schema, Channel, Message)):
+                    batch = take([rec])
                 elif isinstance(rec, Metadata):
                     log.metadata[rec.name] = dict(rec.metadata)
                 elif isinstance(rec, Attachment):
@@ -185,8 +305,12 @@ def open_log(path: str | Path) -> Log:
                 elif isinstance(rec, Footer):
                     footer = True
                 good = fh.tell()
+                if batch:
+                    yield batch
             good = fh.tell()
         except Exception as exc:  # noqa: BLE001 - any failure ends the readable prefix
+            if isinstance(exc, GeneratorExit):
+                raise
             fh.seek(good)
             rest = fh.read(9)
             length = int.from_bytes(rest[1:9], "little") if len(rest) == 9 else None
@@ -210,10 +334,54 @@ def open_log(path: str | Path) -> Log:
             if data_end and not footer and good != size:
                 reason += "; all data read"
             log.truncated = True
-    for msgs in log.messages.values():
-        msgs.sort(key=lambda tm: tm[0])   # stable: equal times keep file order
     log.recovered = (f"read {good} of {size} bytes ({n_messages} messages); "
                      + (reason if log.truncated else "complete"))
+
+
+def open_log(path: str | Path) -> Log:
+    """Every complete record of an MCAP session log, in file order, from a file cut anywhere
+    (one streaming pass; see Log)."""
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"log not found: {p}")
+    log = Log(p)
+    steps: dict[int, list] = {}
+    truth: dict[int, list] = {}
+    by_id: dict[int, int] = {}
+    for batch in _stream(p, log):
+        json_part = [(topic, t, d) for topic, t, d in batch if topic not in BINARY]
+        try:
+            decoded = _decode_json([d for _, _, d in json_part], [topic for topic, _, _ in json_part])
+            for kind, dest in ((STEP_TOPIC, steps), (TRUTH_TOPIC, truth)):
+                sel = [(t, d) for topic, t, d in batch if topic == kind]
+                if sel:
+                    rows = _with_time(decode_fixed(BINARY[kind], [d for _, d in sel], log.schemas.get(kind)),
+                                      [t for t, _ in sel])
+                    for k in np.unique(rows["trial"]).tolist():
+                        dest.setdefault(k, []).append(rows[rows["trial"] == k])
+            datas = [d for topic, _, d in batch if topic == FRAMES_TOPIC]
+            fr = decode_frames(datas, log.schemas.get(FRAMES_TOPIC), data=False) if datas else None
+        except (ValueError, _Corrupt) as exc:   # CRC-checked but not decodable: stop here
+            log.truncated = True
+            log.recovered = f"a chunk that does not decode ({exc}); the records before it"
+            break
+        for (topic, t, _), m in zip(json_part, decoded):
+            log.messages.setdefault(topic, []).append((t, m))
+        if fr is not None and len(fr):
+            tx = int(np.count_nonzero(fr["flags"] & FLAG_TX))
+            log.frame_counts["tx"] += tx
+            log.frame_counts["rx"] += len(fr) - tx
+            log.frame_counts["errors"] += int(np.count_nonzero(fr["flags"] & FLAG_ERROR))
+            ids, n = np.unique(fr["id"], return_counts=True)
+            for i, c in zip(ids.tolist(), n.tolist()):
+                by_id[i] = by_id.get(i, 0) + c
+    for msgs in log.messages.values():
+        msgs.sort(key=lambda tm: tm[0])   # stable: equal times keep file order
+    for src, dest in ((steps, log.steps), (truth, log.truth)):
+        for k, parts in src.items():
+            rows = np.concatenate(parts)
+            dest[k] = rows[np.argsort(rows["j"], kind="stable")]
+    log.frames_by_id = dict(sorted(by_id.items()))
     return log
 
 
@@ -231,21 +399,15 @@ def summarize(log: Log) -> dict:
         s = t["summary"] or {}
         rows.append({k: s.get(k) for k in ("trial", "cost", "cost_true", "alpha", "accepted", "sweep_ms",
                                            "steps", "misses", "aborted", "wall_s")} | {"trial": t["trial"]})
-        for j, m in t["steps"].items():
-            if m.get("final"):
-                continue
-            misses += bool(m.get("miss"))
-            if m.get("compute_us") is not None:
-                compute.append(m["compute_us"])
-            if m.get("slack_us") is not None:
-                slack.append(m["slack_us"])
-    frames = {"tx": 0, "rx": 0, "errors": 0}
-    ids: dict[str, int] = {}
-    for _, f in log.topic("/can/frame"):
-        frames[f["dir"]] += 1
-        frames["errors"] += bool(f["error"])
-        key = f"0x{f['id']:03X}"
-        ids[key] = ids.get(key, 0) + 1
+        st = t["steps"]
+        st = st[~st["final"].astype(bool)]
+        misses += int(np.count_nonzero(st["miss"]))
+        compute.append(st["compute_us"][np.isfinite(st["compute_us"])])
+        slack.append(st["slack_us"][np.isfinite(st["slack_us"])])
+    compute = np.concatenate(compute) if compute else np.zeros(0)
+    slack = np.concatenate(slack) if slack else np.zeros(0)
+    frames = dict(log.frame_counts)
+    ids = {f"0x{i:03X}": n for i, n in log.frames_by_id.items()}
     accepted = [r["cost"] for r in rows if r.get("accepted")]
     events = [(m["kind"], m["text"]) for _, m in log.topic("/session/event")]
     first = rows[0]["cost"] if rows and rows[0].get("cost") is not None else float("nan")
@@ -256,9 +418,10 @@ def summarize(log: Log) -> dict:
             "reduction_pct": (1 - best / first) * 100 if first == first and best == best else float("nan"),
             "stopped": conv or "not finished", "events": events,
             "compute_us": {"p50": _pct(compute, 50), "p99": _pct(compute, 99),
-                           "max": max(compute) if compute else float("nan"), "steps": len(compute)},
+                           "max": float(compute.max()) if len(compute) else float("nan"),
+                           "steps": len(compute)},
             "deadline_misses": misses,
-            "slack_us": {"p50": _pct(slack, 50), "min": min(slack) if slack else float("nan")},
+            "slack_us": {"p50": _pct(slack, 50), "min": float(slack.min()) if len(slack) else float("nan")},
             "frames": frames, "frames_by_id": dict(sorted(ids.items())),
             "method": log.metadata.get("session", {}).get("method", "?")}
 
@@ -312,9 +475,7 @@ def plot_session(log: Log, out_dir: str | Path) -> list[Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
-    truth: dict[int, np.ndarray] = {}
-    for _, m in log.topic("/plant/truth"):
-        truth.setdefault(m["trial"], []).append(m["q"])
+    truth = {k: rows["q"] for k, rows in log.truth.items()}
     accepted = [t for t in trials if t["summary"].get("accepted")]
     final = min(accepted or trials, key=lambda t: t["summary"]["cost"])
     t_grid = np.arange(prob.N + 1) * prob.dt
@@ -364,14 +525,14 @@ def plot_session(log: Log, out_dir: str | Path) -> list[Path]:
     plt.close(fig)
     paths.append(p)
 
-    comp = [m["compute_us"] for t in trials for m in t["steps"].values()
-            if not m.get("final") and m.get("compute_us") is not None]
+    comp = np.concatenate([t["steps"]["compute_us"][~t["steps"]["final"].astype(bool)] for t in trials])
+    comp = comp[np.isfinite(comp)]
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.hist(comp, bins=100, color="0.3")
     ax.set_yscale("log")
     ax.set_xlabel("policy compute per step [us]")
     ax.set_ylabel("steps")
-    ax.set_title(f"p50 {np.median(comp):.1f} us, p99 {np.percentile(comp, 99):.1f} us, max {max(comp):.0f} us")
+    ax.set_title(f"p50 {np.median(comp):.1f} us, p99 {np.percentile(comp, 99):.1f} us, max {comp.max():.0f} us")
     fig.tight_layout()
     p = out / "compute_hist.png"
     fig.savefig(p, dpi=110)
@@ -434,14 +595,13 @@ def export(path: str, fmt: str, out: str | None = None) -> Path:
     if fmt not in writers:
         raise UserError(f"--format {fmt!r}: expected one of blf, asc, log")
     log = open_log(path)
-    frames = log.topic("/can/frame")
-    if not frames:
+    if not sum(log.frames_by_id.values()):
         raise UserError(f"{path}: no CAN frames in this log")
     dest = Path(out) if out else Path(path).with_suffix(f".{fmt}")
     dest.parent.mkdir(parents=True, exist_ok=True)   # a missing folder is made, not refused
     writer = writers[fmt](str(dest))
     try:
-        for t, f in sorted(frames, key=lambda tf: tf[0]):
+        for t, f in frame_dicts(log.frames()):
             writer.on_message_received(can.Message(
                 timestamp=t / 1e9, arbitration_id=f["id"], is_extended_id=f["extended"],
                 dlc=f["dlc"], data=bytes(f["data"]), is_error_frame=f["error"],

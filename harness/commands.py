@@ -191,6 +191,8 @@ def register(sub) -> None:
     tim.add_argument("--json", default=None, metavar="FILE", help="write the figures as JSON (- for stdout)")
     tim.set_defaults(func=_bench_timing)
 
+    from harness.session_bench import register as register_session_bench
+    register_session_bench(bsub)   # hil bench session
     register_campaign(sub)
     from harness.testing import register as register_testing
     register_testing(sub)        # hil test: fault scenarios and verdicts

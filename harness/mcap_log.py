@@ -1,25 +1,31 @@
-"""One MCAP file per session: one writer thread fed by a queue.
+"""One MCAP file per session, written by its own process.
 
-The mcap Writer is not thread-safe, and nothing on the hot path may wait on disk, so
-every record goes through `McapLog.put` (a non-blocking queue put of plain Python
-values) and a single thread encodes JSON and writes zstd chunks. A trial's per-step
-data is handed over as arrays when the trial ends (while the drives are disabled), so
-the 1 kHz loop never encodes anything. `flush()` (the session calls it when a trial ends)
-closes the chunk in progress through mcap's public `Writer.flush()` and fsyncs the file,
-so a session killed at any point (kill -9, power loss) keeps every completed trial; the
-metadata and attachments are written and fsynced by the constructor, before any chunk.
-A write error (disk full, file-size limit) stops all further writing, so the file keeps
-a clean prefix, and is raised by the next `flush()`/`close()` as a one-line UserError.
+Nothing on the hot path may wait on disk, and encoding a trial (~12000 messages) takes
+tens of milliseconds of interpreter time, so the file is written by a child process
+(`writer_main`) on the machine's other core: `McapLog.put*` pickle plain values and arrays
+down a pipe, and the child encodes (protobuf in bulk, JSON), compresses (zstd chunks) and
+writes. A trial's per-step data is handed over as arrays when the trial ends (the drives
+disabled). `flush()` closes the chunk in progress through mcap's public `Writer.flush()`
+and fsyncs the file; the session asks for it when a trial ends (`flush_begin`) and waits
+for it (`flush_wait`) after the next offline sweep, before the trial is reported or the
+next one starts, so a session killed at any point keeps every reported trial. If the
+session dies (kill -9), the child writes what it was given and finishes the file. The
+metadata and attachments are written and fsynced before the constructor returns. A write
+error (disk full, file-size limit) stops all further writing, so the file keeps a clean
+prefix, and is raised by the next flush or `close()` as a one-line UserError.
 
-Channels (JSON schema, Foxglove-plottable: flat numbers and fixed arrays, {sec, nsec} times):
-  /can/frame          every CAN frame, both directions: dir, id, extended, remote, dlc, data,
-                      error; stamped on one clock (time.time_ns when the frame passed the
-                      controller's tap) and in time order within a trial
+Channels. Per step and per frame, protobuf (harness.log_channels: encoded in bulk per trial,
+schema = the FileDescriptorSet, Foxglove-readable):
+  /can/frames         every CAN frame, both directions, batched per SYNC cycle: time (one
+                      clock: time.time_ns when the frame passed the controller's tap), id,
+                      flags (tx, extended, remote, error), dlc, data; in time order
   /controller/step    per step: estimated x, dx, du, u (policy), u_sent, compute_us,
-                      slack_us, miss, encoder counts and validity
+                      slack_us, policy_us, miss, encoder counts and validity
   /plant/truth        GROUND TRUTH from the FMU (q, qd, x_E, y_E): never seen by the
                       controller; logged for analysis only
+Per trial and per event, JSON (JSON schema; flat numbers and fixed arrays, {sec, nsec} times):
   /trial/summary      per trial: cost, alpha, accepted, sweep time, frame counts, timing
+  /model/params       the controller's learned model after a trial
   /session/event      start, resume, interruption, faults, finish
   /fault/injected     every injected fault (can_bridge.faults): time, trial, step, kind, target,
                       action, CAN id, the frame's data after the fault, value, the fault's spec
@@ -31,7 +37,9 @@ from __future__ import annotations
 import json
 import math
 import os
-import queue
+import pickle
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -40,6 +48,8 @@ from typing import Any
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from harness.log_channels import (PACKAGE, TOPICS as BINARY_TOPICS, encode_fixed, encode_frames,
+                                  file_descriptor_set)
 from plants.errors import UserError
 
 PROFILE = "hil-oc"
@@ -69,32 +79,6 @@ def _counts(*known: str) -> dict:
 
 
 SCHEMAS: dict[str, dict] = {
-    "/can/frame": {
-        "title": "hil_oc.CanFrame",
-        "type": "object",
-        "properties": {"timestamp": TIME, "trial": {"type": "integer"},
-                       "dir": {"type": "string", "enum": ["tx", "rx"]},
-                       "id": {"type": "integer"}, "extended": {"type": "boolean"},
-                       "remote": {"type": "boolean"}, "dlc": {"type": "integer"},
-                       "data": {"type": "array", "items": {"type": "integer"}, "maxItems": 64},
-                       "error": {"type": "boolean"}},
-    },
-    "/controller/step": {
-        "title": "hil_oc.ControllerStep",
-        "type": "object",
-        "properties": {"timestamp": TIME, "trial": {"type": "integer"}, "j": {"type": "integer"},
-                       "x": _arr(6), "dx": _arr(6), "du": _arr(3), "u": _arr(3), "u_sent": _arr(3),
-                       "compute_us": {"type": "number"}, "slack_us": {"type": "number"},
-                       "miss": {"type": "boolean"}, "enc_raw": _arr(3, "integer"),
-                       "enc_valid": _arr(3, "boolean"), "final": {"type": "boolean"}},
-    },
-    "/plant/truth": {
-        "title": "hil_oc.PlantTruth (ground truth, never seen by the controller)",
-        "type": "object",
-        "properties": {"timestamp": TIME, "trial": {"type": "integer"}, "j": {"type": "integer"},
-                       "q": _arr(3), "qd": _arr(3), "x_E": {"type": "number"},
-                       "y_E": {"type": "number"}},
-    },
     "/trial/summary": {
         "title": "hil_oc.TrialSummary",
         "type": "object",
@@ -108,6 +92,7 @@ SCHEMAS: dict[str, dict] = {
                        "filled_steps": {"type": "integer"},
                        "compute_p50_us": {"type": "number"}, "compute_p99_us": {"type": "number"},
                        "compute_max_us": {"type": "number"},
+                       "policy_p50_us": {"type": "number"}, "policy_p99_us": {"type": "number"},
                        "phases_us": {"type": "object", "properties": {
                            ph: {"type": "object", "properties": {q: {"type": "number"}
                                                                 for q in ("p50", "p99", "max")}}
@@ -194,24 +179,202 @@ CHUNK_SIZE = 4 << 20
 
 
 class McapLog:
-    """The session's log file. `put(topic, t_ns, message)` from any thread; `flush()` at
-    the end of each trial (everything put so far is then on disk); `close()`."""
+    """The session's log file, written by a child process (see the module docstring).
+    `put(topic, t_ns, message)` from any thread; `flush()` at the end of each trial
+    (everything put so far is then on disk), or `flush_begin()` now and `flush_wait()`
+    later, so the encoding overlaps the next offline sweep; `close()`."""
 
     def __init__(self, path: str | Path, config_toml: str = "", session: dict | None = None,
                  model_description: bytes | None = None):
         self.path = Path(path)
         self.error: BaseException | None = None
+        self.encode_s: list[float] = []   # per trial: encoding and writing its messages [s]
         self._closed = False
-        self._broken = False          # a write failed: nothing more goes to the file
+        self._pending = 0                 # flushes asked for and not yet answered
+        self._lock = threading.Lock()     # one sender at a time on the pipe
         if not callable(getattr(Writer, "flush", None)):
             raise UserError("harness needs mcap >= 1.6 (Writer.flush); "
                             ".venv/bin/pip install 'mcap>=1.6,<2'")
-        try:
+        try:   # created here, so a bad path is refused before any process starts
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._fh = open(self.path, "wb")
+            open(self.path, "wb").close()
         except OSError as exc:
             raise UserError(f"log {self.path}: cannot create ({exc.strerror or exc})") from None
+        # a child process by subprocess (not multiprocessing: a Dask worker is a daemonic
+        # process, which multiprocessing forbids children), in its own session so the
+        # terminal's Ctrl-C reaches only the session, which then closes the log
+        self._proc = subprocess.Popen(
+            [sys.executable, "-c", _BOOT], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            start_new_session=True)
+        self._out, self._in = self._proc.stdin, self._proc.stdout
+        self._send(("start", list(sys.path), str(self.path), config_toml, session or {},
+                    model_description))
+        self._answer()            # the metadata and attachments are on disk (or the error)
+        self._raise()
+
+    # -- producers (any thread) ---------------------------------------------------
+    def _send(self, item) -> None:
+        with self._lock:
+            if self._closed and item[0] != "close":
+                return
+            try:
+                pickle.dump(item, self._out, protocol=pickle.HIGHEST_PROTOCOL)
+                self._out.flush()
+            except (OSError, ValueError):   # the writer is gone: flush/close report it
+                self._gone()
+
+    def put(self, topic: str, t_ns: int, message: dict) -> None:
+        self._send(("msg", topic, t_ns, message))
+
+    def put_raw(self, topic: str, t_ns: int, data: bytes) -> None:
+        """An already encoded message (copied from another log on resume)."""
+        self._send(("raw", topic, t_ns, data))
+
+    def put_trial(self, bundle: dict) -> None:
+        """A whole trial's arrays, encoded by the writer (see trial_messages)."""
+        self._send(("trial", bundle))
+
+    def put_frames(self, trial: int, frames) -> None:
+        """Tapped frames (FrameBuffer records or tuples) outside a trial's bundle, e.g. after
+        the last trial."""
+        self._send(("frames", trial, frames))
+
+    def flush_begin(self) -> None:
+        """Ask for a flush without waiting for it (flush_wait waits)."""
+        if not self._closed:
+            self._send(("flush",))
+            self._pending += 1
+
+    def flush_wait(self) -> None:
+        """Wait for every flush asked for: on return, everything put before them is on disk
+        (chunk closed, fsync). Raises the writer's error, if any."""
+        while self._pending and self.error is None:
+            self._answer()
+            self._pending -= 1
+        self._pending = 0
+        self._raise()
+
+    def flush(self) -> None:
+        """Close the chunk in progress and fsync: on return, everything put so far (before
+        this call, from this thread) is on disk. Raises the writer's error, if any."""
+        self.flush_begin()
+        self.flush_wait()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self.flush_wait_quietly()
+        self._send(("close",))
+        self._closed = True
+        if self.error is None:
+            self._answer()
+        for f in (self._out, self._in):
+            try:
+                f.close()
+            except OSError:
+                pass
         try:
+            self._proc.wait(timeout=10.0)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait()
+        self._raise()
+
+    def flush_wait_quietly(self) -> None:
+        try:
+            self.flush_wait()
+        except UserError:
+            pass      # kept in self.error: close() raises it
+
+    # -- answers and errors -------------------------------------------------------------
+    def _answer(self) -> None:
+        """One answer of the writer: ("ok", encode times) or ("error", text)."""
+        try:
+            kind, value = pickle.load(self._in)
+        except (EOFError, OSError, pickle.UnpicklingError):
+            self._gone()
+            return
+        if kind == "error":
+            if self.error is None:
+                self.error = UserError(value)
+        else:
+            self.encode_s.extend(value)
+
+    def _gone(self) -> None:
+        if self.error is None:
+            self.error = UserError(f"log {self.path}: the writer process stopped")
+
+    def _raise(self) -> None:
+        if self.error is not None:
+            raise self.error
+
+
+# the writer process: its first item names the import path, so it imports this module
+# as its parent does (an editable install, a test's sys.path)
+_BOOT = ("import pickle, sys; item = pickle.load(sys.stdin.buffer); sys.path[:0] = item[1]; "
+         "from harness.mcap_log import writer_main; writer_main(item)")
+
+
+def writer_main(start: tuple) -> None:
+    """The writer process: records from stdin, in order, into the MCAP file; answers on
+    stdout. It runs on after its parent dies (kill -9): the end of stdin is its signal to
+    finish the file."""
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)    # Ctrl-C is the session's to handle
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)   # so is SIGTERM: it closes the log
+    inp, out = sys.stdin.buffer, sys.stdout.buffer
+    sys.stdout = sys.stderr                         # stdout is the answer pipe
+
+    def answer(a) -> None:
+        try:
+            pickle.dump(a, out, protocol=pickle.HIGHEST_PROTOCOL)
+            out.flush()
+        except OSError:
+            pass      # the session is gone; the file is still finished
+
+    _, _, path, config_toml, session, model_description = start
+    w = _Writer(Path(path))
+    answer(w.start(config_toml, session, model_description))
+    while True:
+        try:
+            item = pickle.load(inp)
+        except (EOFError, OSError, pickle.UnpicklingError):  # the session is gone: close the file
+            w.finish()
+            return
+        kind = item[0]
+        w.handle(item)
+        if kind in ("flush", "close"):
+            answer(w.answer())
+        if kind == "close":
+            return
+
+
+class _Writer:
+    """The MCAP writer of the writer process."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.error: str | None = None   # the first write error: nothing more is written
+        self.encode_s: list[float] = []
+        self._seq = 0
+        self._fh = None
+        self._w = None
+
+    def _fail(self, exc: BaseException) -> None:
+        if self.error is None:
+            self.error = (f"log {self.path}: cannot write ({exc.strerror or exc})"
+                          if isinstance(exc, OSError) else f"log {self.path}: {type(exc).__name__}: {exc}")
+
+    def answer(self):
+        """("ok", encode times since the last answer) or ("error", the first write error)."""
+        if self.error is not None:
+            return ("error", self.error)
+        out, self.encode_s = self.encode_s, []
+        return ("ok", out)
+
+    def start(self, config_toml: str, session: dict, model_description):
+        try:
+            self._fh = open(self.path, "wb")
             self._w = Writer(self._fh, compression=CompressionType.ZSTD, chunk_size=CHUNK_SIZE)
             self._w.start(profile=PROFILE, library="hil-oc")
             # metadata and attachments first: they go straight to the file (not into a
@@ -228,147 +391,86 @@ class McapLog:
                                        model_description)
             # schemas and channels go into the first chunk, in front of its messages
             self._channels = {}
+            fds = file_descriptor_set()
+            for topic, name in BINARY_TOPICS.items():
+                sid = self._w.register_schema(f"{PACKAGE}.{name}", "protobuf", fds)
+                self._channels[topic] = self._w.register_channel(topic, "protobuf", sid)
             for topic, schema in SCHEMAS.items():
                 sid = self._w.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
                 self._channels[topic] = self._w.register_channel(topic, "json", sid)
             self._sync()
             _fsync_dir(self.path.parent)   # the new file's directory entry, for power loss
-        except OSError as exc:
-            self._fh_close()
-            raise self._user_error(exc) from None
-        self._q: queue.SimpleQueue = queue.SimpleQueue()
-        self._seq = 0
-        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
-        self._thread.start()
+        except BaseException as exc:  # noqa: BLE001 - reported to the session
+            self._fail(exc)
+        return self.answer()
 
-    # -- producers (any thread) ---------------------------------------------------
-    def put(self, topic: str, t_ns: int, message: dict) -> None:
-        self._q.put(("msg", topic, t_ns, message))
-
-    def put_raw(self, topic: str, t_ns: int, data: bytes) -> None:
-        """An already encoded message (copied from another log on resume)."""
-        self._q.put(("raw", topic, t_ns, data))
-
-    def put_trial(self, bundle: dict) -> None:
-        """A whole trial's arrays, encoded by the writer thread (see trial_messages)."""
-        self._q.put(("trial", bundle))
-
-    def flush(self) -> None:
-        """Close the chunk in progress and fsync: on return, everything put so far (before
-        this call, from this thread) is on disk. Raises the writer's error, if any."""
-        if self._closed:
-            self._raise()
-            return
-        done = threading.Event()
-        self._q.put(("flush", done))
-        self._wait(done)
-        self._raise()
-
-    def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        done = threading.Event()
-        self._q.put(("close", done))
-        self._wait(done)
-        self._thread.join(timeout=5.0)
-        self._fh_close()
-        self._raise()
-
-    # -- errors ---------------------------------------------------------------------
-    def _user_error(self, exc: OSError) -> UserError:
-        return UserError(f"log {self.path}: cannot write ({exc.strerror or exc})")
-
-    def _raise(self) -> None:
-        if self.error is not None:
-            raise self.error
-
-    def _wait(self, done: threading.Event) -> None:
-        """Wait for the writer thread to get to `done`; never forever if it has died."""
-        while not done.wait(0.5):
-            if not self._thread.is_alive():
-                if self.error is None:
-                    self.error = UserError(f"log {self.path}: the writer thread stopped")
-                return
-
-    def _fail(self, exc: BaseException) -> None:
-        """The first write error: kept for flush/close; nothing more is written."""
-        self._broken = True
-        if self.error is None:
-            self.error = self._user_error(exc) if isinstance(exc, OSError) else exc
-
-    def _fh_close(self) -> None:
-        try:
-            self._fh.close()
-        except OSError as exc:   # buffered bytes that cannot be written (disk still full)
-            if self.error is None:
-                self.error = self._user_error(exc)
-
-    # -- the writer thread ------------------------------------------------------------
     def _sync(self):
         self._w.flush()            # public (mcap >= 1.6): finish the open chunk, flush the stream
         os.fsync(self._fh.fileno())
 
     def _write(self, topic, t_ns, message):
         msg = {k: v for k, v in _clean(message).items() if v is not None}   # see DRAFT
-        data = json.dumps(msg, separators=(",", ":")).encode()
+        self._add(topic, t_ns, json.dumps(msg, separators=(",", ":")).encode())
+
+    def _add(self, topic, t_ns, data: bytes):
         self._w.add_message(self._channels[topic], t_ns, data, t_ns, self._seq)
         self._seq += 1
 
-    def _run(self):
-        # One item at a time, in put order: a trial's summary (put after its steps and
-        # frames) is written after them, so a cut file never holds a summary without them.
-        while True:
-            item = self._q.get()
-            kind = item[0]
-            try:
-                if self._broken:
-                    pass           # keep a clean prefix on disk: no record after a failed one
-                elif kind == "msg":
-                    self._write(*item[1:])
-                elif kind == "raw":
-                    _, topic, t_ns, data = item
-                    self._w.add_message(self._channels[topic], t_ns, data, t_ns, self._seq)
-                    self._seq += 1
-                elif kind == "trial":
-                    for topic, t_ns, msg in trial_messages(item[1]):
-                        self._write(topic, t_ns, msg)
-                elif kind == "flush":
-                    self._sync()
-                elif kind == "close":
-                    self._w.finish()
-                    self._fh.flush()
-                    os.fsync(self._fh.fileno())
-            except BaseException as exc:  # noqa: BLE001 - reported by flush/close
-                self._fail(exc)
-            finally:
-                if kind in ("flush", "close"):
-                    item[1].set()   # waiters are released whatever happened
-            if kind == "close":
-                return
+    def handle(self, item):
+        """One item, in put order: a trial's summary (put after its steps and frames) is
+        written after them, so a cut file never holds a summary without them."""
+        kind = item[0]
+        try:
+            if self.error is not None:
+                pass           # keep a clean prefix on disk: no record after a failed one
+            elif kind == "msg":
+                self._write(*item[1:])
+            elif kind == "raw":
+                self._add(*item[1:])
+            elif kind == "trial":
+                t = time.perf_counter()
+                for topic, t_ns, data in trial_messages(item[1]):
+                    self._add(topic, t_ns, data)
+                self.encode_s.append(time.perf_counter() - t)
+            elif kind == "frames":
+                for t_ns, data in encode_frames(item[1], item[2]):
+                    self._add("/can/frames", t_ns, data)
+            elif kind == "flush":
+                self._sync()
+            elif kind == "close":
+                self.finish()
+        except BaseException as exc:  # noqa: BLE001 - reported by flush/close
+            self._fail(exc)
 
-
-def frame_message(trial: int, frame: tuple) -> dict:
-    """The /can/frame message of a tapped frame (t_ns, dir, id, extended, remote, dlc, data,
-    error), as harness.trial.FrameBuffer records it."""
-    t, d, cid, ext, rtr, dlc, data, err = frame
-    return {"timestamp": stamp(t), "trial": trial, "dir": d, "id": cid, "extended": ext,
-            "remote": rtr, "dlc": dlc, "data": list(data), "error": err}
+    def finish(self) -> None:
+        try:
+            if self.error is None and self._w is not None:
+                self._w.finish()
+                self._fh.flush()
+                os.fsync(self._fh.fileno())
+        except BaseException as exc:  # noqa: BLE001
+            self._fail(exc)
+        finally:
+            if self._fh is not None:
+                try:
+                    self._fh.close()
+                except OSError as exc:   # buffered bytes that cannot be written (disk still full)
+                    self._fail(exc)
 
 
 def trial_messages(b: dict):
-    """Messages of one trial from its arrays: frames, steps, truth (in time order per topic).
+    """(topic, log time, encoded message) of one trial from its arrays: frame batches, steps,
+    truth (in time order per topic).
 
     b: trial, t0_ns and t0_perf (to map perf_counter seconds to wall ns), frames (list of
-    FrameBuffer tuples, see frame_message), x (N+1, 6), x_ref (N+1, 6) or
-    None, u (N, 3), u_sent (N, 3), du (N, 3) or None, compute (N,), slack (N,), miss (N,),
-    t_meas (N+1,), enc_raw (N+1, 3), enc_valid (N+1, 3), truth (dict q, qd, x_E, y_E,
-    t (perf)) or None, steps (setpoints sent).
+    FrameBuffer records or tuples), x (N+1, 6), x_ref (N+1, 6) or None, u (N, 3), u_sent (N, 3), du
+    (N, 3) or None, compute (N,), slack (N,), policy (N,) or None, miss (N,), t_meas (N+1,),
+    t_sync (N+1,), enc_raw (N+1, 3), enc_valid (N+1, 3), truth (dict q, qd, x_E, y_E) or None.
     """
     trial, t0_ns, t0p = b["trial"], b["t0_ns"], b["t0_perf"]
 
     def ns(tp):
-        return t0_ns + int((tp - t0p) * 1e9)
+        return t0_ns + ((np.asarray(tp, float) - t0p) * 1e9).astype(np.int64)
 
     # a step's time: when its answer was complete, else when its SYNC left (a missed step
     # has no answer time); never earlier than the step before, so the channel stays ordered
@@ -376,31 +478,43 @@ def trial_messages(b: dict):
     t_sync = np.asarray(b.get("t_sync", t_meas), float)
     t_step = np.where(np.isfinite(t_meas), t_meas, t_sync)
     t_step = np.where(np.isfinite(t_step), t_step, t0p)
-    t_step = np.maximum.accumulate(t_step)
+    t_step = ns(np.maximum.accumulate(t_step))
 
-    for f in sorted(b["frames"], key=lambda f: f[0]):   # two threads tap: restore time order
-        yield "/can/frame", f[0], frame_message(trial, f)
-    x, u, u_sent = b["x"], b["u"], b["u_sent"]
+    for t, data in encode_frames(trial, b["frames"]):
+        yield "/can/frames", t, data
+    x, u = np.asarray(b["x"], float), np.asarray(b["u"], float)
     N = u.shape[0]
+
+    def steps(a, width):        # (N, width) -> (N + 1, width): the final step has zeros
+        out = np.zeros((N + 1, width))
+        if a is not None:
+            out[:N] = np.asarray(a, float).reshape(N, width)
+        return out
+
+    def per_step(a):
+        out = np.zeros(N + 1)
+        if a is not None:
+            out[:N] = np.asarray(a, float)[:N]
+        return out
+
     xref = b.get("x_ref")
-    du = b.get("du")
-    zeros3 = [0.0, 0.0, 0.0]
-    for j in range(N + 1):
-        t = ns(t_step[j])
-        final = j == N
-        xj = x[j]
-        msg = {"timestamp": stamp(t), "trial": trial, "j": j, "x": xj,
-               "dx": (xj - xref[j]) if xref is not None else [0.0] * 6,
-               "du": zeros3 if final or du is None else du[j],
-               "u": zeros3 if final else u[j], "u_sent": zeros3 if final else u_sent[j],
-               "compute_us": 0.0 if final else b["compute"][j] * 1e6,
-               "slack_us": 0.0 if final else b["slack"][j] * 1e6,
-               "miss": False if final else bool(b["miss"][j]),
-               "enc_raw": b["enc_raw"][j], "enc_valid": b["enc_valid"][j], "final": final}
-        yield "/controller/step", t, msg
+    final = np.zeros(N + 1, bool)
+    final[N] = True
+    cols = {"trial": np.full(N + 1, trial), "j": np.arange(N + 1), "x": x,
+            "dx": x - np.asarray(xref, float) if xref is not None else np.zeros((N + 1, 6)),
+            "du": steps(b.get("du"), 3), "u": steps(u, 3), "u_sent": steps(b["u_sent"], 3),
+            "compute_us": per_step(b["compute"]) * 1e6, "slack_us": per_step(b["slack"]) * 1e6,
+            "policy_us": per_step(b.get("policy")) * 1e6,
+            "miss": np.append(np.asarray(b["miss"], bool)[:N], False),
+            "enc_raw": np.asarray(b["enc_raw"]), "enc_valid": np.asarray(b["enc_valid"], bool),
+            "final": final}
+    for t, data in zip(t_step.tolist(), encode_fixed("ControllerStep", cols)):
+        yield "/controller/step", t, data
     truth = b.get("truth")
     if truth is not None:
-        for j in range(len(truth["q"])):
-            t = ns(truth["t"][j]) if "t" in truth else ns(t_step[min(j, N)])
-            yield "/plant/truth", t, {"timestamp": stamp(t), "trial": trial, "j": j, "q": truth["q"][j],
-                                      "qd": truth["qd"][j], "x_E": truth["x_E"][j], "y_E": truth["y_E"][j]}
+        M = len(truth["q"])
+        t = t_step[np.minimum(np.arange(M), N)]
+        cols = {"trial": np.full(M, trial), "j": np.arange(M), "q": truth["q"], "qd": truth["qd"],
+                "x_E": truth["x_E"], "y_E": truth["y_E"]}
+        for tt, data in zip(t.tolist(), encode_fixed("PlantTruth", cols)):
+            yield "/plant/truth", tt, data

@@ -29,6 +29,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from can_bridge import codec
+from harness.log_channels import frame_dicts
 from plants.errors import UserError
 
 HOT_RX = frozenset(codec.ENCODER_IDS + codec.DRIVE_TPDO_IDS + codec.TRUTH_IDS)
@@ -114,7 +115,7 @@ class _LogPort:
 
 def _trial_frames(log, k: int):
     """(segments, logged RPDO1 frames with their steps) of trial k."""
-    frames = [m for _, m in sorted(log.topic("/can/frame"), key=lambda tm: tm[0]) if m["trial"] == k]
+    frames = [m for _, m in frame_dicts(log.frames(trial=k))]
     segments: list[list] = []
     rpdo: list[tuple] = []
     n_sync = 0
@@ -175,14 +176,12 @@ def replay(log_path: str | Path, trial: Optional[int] = None,
                             "replayed; setpoints after a miss may differ")
     # the sweep's inputs: the reference the policy's updates are measured against
     steps = trials[k]["steps"]
-    if policy.updates is not None and method.reference is not None and steps:
+    if policy.updates is not None and method.reference is not None and len(steps):
         ref = np.asarray(method.reference, float)
-        err = 0.0
-        for j, m in steps.items():
-            if j < len(ref) and m.get("dx") is not None and m.get("x") is not None:
-                x_ref = np.asarray(m["x"], float) - np.asarray(m["dx"], float)
-                if np.all(np.isfinite(x_ref)):
-                    err = max(err, float(np.max(np.abs(x_ref - ref[j]))))
+        steps = steps[steps["j"] < len(ref)]
+        x_ref = steps["x"] - steps["dx"]
+        ok = np.all(np.isfinite(x_ref), axis=1)
+        err = float(np.max(np.abs(x_ref[ok] - ref[steps["j"][ok]]), initial=0.0))
         result.reference_error = err if err > 1e-9 else 0.0
     if wrap is not None:
         policy = wrap(policy)
@@ -231,8 +230,8 @@ def play_onto(log_path: str | Path, bus: str, trial: Optional[int] = None, perio
     from can_bridge.bus import open_bus
 
     log = open_log(log_path)
-    frames = [(t, m) for t, m in sorted(log.topic("/can/frame"), key=lambda tm: tm[0])
-              if m["dir"] == "tx" and (trial is None or m["trial"] == trial)
+    frames = [(t, m) for t, m in frame_dicts(log.frames(trial=trial))
+              if m["dir"] == "tx"
               and (not hot or m["id"] == codec.SYNC_ID or m["id"] in codec.DRIVE_RPDO_IDS)]
     if not frames:
         raise UserError(f"{log_path}: no controller frames" + (f" in trial {trial}" if trial is not None else ""))

@@ -30,7 +30,7 @@ import numpy as np
 
 from controller.method import LearningMethod, Method, MethodName, TimedPolicy
 from harness.config import Config, from_dict
-from harness.mcap_log import McapLog, frame_message, stamp
+from harness.mcap_log import McapLog, stamp
 from harness.trial import FrameBuffer, run_trial
 from plants.errors import UserError
 
@@ -109,6 +109,7 @@ class SessionResult:
     reason: str
     best_cost: float
     interrupted: bool = False
+    encode_s: list = field(default_factory=list)   # per trial: the log's encoding and writing [s]
 
 
 def say(*args) -> None:
@@ -186,6 +187,7 @@ class Session:
         discard = False
         self._started = False
         self._injected: list = []     # this trial's fault injections (can_bridge.faults)
+        self._report: str | None = None   # the last trial's line, printed once it is on disk
         frames = FrameBuffer()
         try:
             from can_bridge.rig import open_rig
@@ -202,8 +204,8 @@ class Session:
                                             "text": f"{cfg.method.name} on {cfg.wire.bus}, offline {offline_s:.1f} s"})
             if self.old_log is not None:
                 keep = {t["trial"] for t in self.replay}
-                for topic, t_ns, raw in self.old_log.raw:
-                    if topic == "/session/event" or json.loads(raw).get("trial") in keep:
+                for topic, t_ns, raw in self.old_log.raw_records():
+                    if topic == "/session/event" or _trial_of(topic, raw) in keep:
                         log.put_raw(topic, t_ns, raw)
             if self.replay:
                 now = time.time_ns()
@@ -214,6 +216,7 @@ class Session:
                      f"{problem.N} steps of {problem.dt * 1e3:g} ms)")
             while not method.done:
                 self._one_trial(method, rig, frames, problem, log)
+            self._settle(log)
             if isinstance(method, LearningMethod) and method.model_reports:
                 # the learned model, for a later session's [model] params_file
                 method.learner.save(path.with_suffix(".params.json"))
@@ -222,12 +225,14 @@ class Session:
             if log is None:
                 raise
             interrupted = True
+            self._settle_quietly(log)
             now = time.time_ns()
             log.put("/session/event", now, {"timestamp": stamp(now), "kind": "interrupted",
                                             "text": f"interrupted during trial {len(method.outcomes)}; "
                                                     "drives disabled"})
             self.out("interrupted: drives disabled, log closed")
         except SessionAborted as exc:
+            self._settle_quietly(log)
             now = time.time_ns()
             log.put("/session/event", now, {"timestamp": stamp(now), "kind": "aborted", "text": str(exc)})
             self.out(f"aborted: {exc}")
@@ -241,8 +246,8 @@ class Session:
                     rig.close()
                 # frames after the last trial: an interrupted trial's safe-state commands,
                 # the rig's own shutdown
-                for f in sorted(frames.take(), key=lambda f: f[0]) if log is not None else ():
-                    log.put("/can/frame", f[0], frame_message(len(method.outcomes), f))
+                if log is not None:
+                    log.put_frames(len(method.outcomes), frames.take())
             finally:
                 try:
                     if log is not None:
@@ -256,12 +261,14 @@ class Session:
                     if threading_main():
                         signal.signal(signal.SIGTERM, old_term)
         best = min((o.cost for o in method.outcomes if o.accepted), default=float("nan"))
-        return SessionResult(path, method.outcomes, method.done, method.reason, best, interrupted)
+        return SessionResult(path, method.outcomes, method.done, method.reason, best, interrupted,
+                             list(log.encode_s) if log is not None else [])
 
     def _one_trial(self, method: Method, rig, frames, problem, log) -> None:
         t = time.perf_counter()
         policy = method.next_policy()
         sweep_ms = (time.perf_counter() - t) * 1e3
+        self._settle(log)            # the last trial on disk and reported before this one runs
         x_ref = method.reference if policy.updates is not None else None
         trial_index = len(method.outcomes)
         self._started = True
@@ -288,7 +295,7 @@ class Session:
             report = {k: v for k, v in method.model_reports[trial_index].items()
                       if isinstance(v, (int, float, bool, str, list, dict))}
             log.put("/model/params", now, {**report, "timestamp": stamp(now), "trial": trial_index})
-            log.flush()
+            log.flush_begin()
 
     def _log_trial(self, log, trial, data, policy, x_ref, outcome, sweep_ms, method, problem):
         rec = data.record
@@ -298,6 +305,8 @@ class Session:
         n = rec.steps_done
         comp = rec.compute[:n][np.isfinite(rec.compute[:n])] * 1e6
         comp = comp if len(comp) else np.zeros(1)
+        pol = rec.policy[:n][np.isfinite(rec.policy[:n])] * 1e6
+        pol = pol if len(pol) else np.zeros(1)
         cost_true = float(problem.cost(truth["x"], U)) if truth is not None and outcome else float("nan")
         summary = {"trial": trial, "method": method.name,
                    "cost": outcome.cost if outcome else float("nan"), "cost_true": cost_true,
@@ -311,12 +320,13 @@ class Session:
                    "filled_steps": data.filled,
                    "compute_p50_us": float(np.median(comp)), "compute_p99_us": float(np.percentile(comp, 99)),
                    "compute_max_us": float(comp.max()),
+                   "policy_p50_us": float(np.median(pol)), "policy_p99_us": float(np.percentile(pol, 99)),
                    **_phase_stats(policy),
                    "frames_tx": dict(rec.frames_tx), "frames_rx": dict(rec.frames_rx),
                    "done": bool(method.done), "reason": method.reason}
         bundle = {"trial": trial, "t0_ns": data.t0_ns, "t0_perf": data.t0_perf, "frames": data.frames,
                   "x": X, "x_ref": x_ref, "u": rec.u_policy, "u_sent": U,
-                  "du": policy.updates, "compute": rec.compute, "slack": rec.slack,
+                  "du": policy.updates, "compute": rec.compute, "slack": rec.slack, "policy": rec.policy,
                   "miss": rec.miss, "t_meas": rec.t_meas, "t_sync": rec.t_sync, "enc_raw": rec.enc_raw,
                   "enc_valid": rec.enc_valid, "truth": truth}
         log.put_trial(bundle)
@@ -326,15 +336,38 @@ class Session:
         t_end = data.t0_ns + int(data.wall_s * 1e9)
         summary["timestamp"] = stamp(t_end)
         log.put("/trial/summary", t_end, summary)
-        # on disk (chunk closed, fsync) before the trial is reported or the next one starts;
-        # waiting also keeps the encoding away from the sweep's and the trial's timing
-        log.flush()
+        # on disk (chunk closed, fsync) before the trial is reported or the next one starts
+        # (see _settle): the writer process encodes it while the next sweep runs
+        log.flush_begin()
         if outcome is not None:
             flag = "accepted" if outcome.accepted else "REJECTED"
             true_txt = f" (true {cost_true:.5g})" if cost_true == cost_true else ""
-            self.out(f"trial {trial:3d}  cost {outcome.cost:10.5g}{true_txt}  alpha {outcome.alpha:7.4g}  "
-                     f"{flag:8s}  sweep {sweep_ms:6.1f} ms  step p50 {summary['compute_p50_us']:5.1f} us "
-                     f"p99 {summary['compute_p99_us']:6.1f} us  misses {summary['misses']}  {data.wall_s:5.2f} s")
+            self._report = (f"trial {trial:3d}  cost {outcome.cost:10.5g}{true_txt}  alpha {outcome.alpha:7.4g}  "
+                            f"{flag:8s}  sweep {sweep_ms:6.1f} ms  step p50 {summary['compute_p50_us']:5.1f} us "
+                            f"p99 {summary['compute_p99_us']:6.1f} us (policy {summary['policy_p50_us']:4.1f}) "
+                            f" misses {summary['misses']}  {data.wall_s:5.2f} s")
+
+    def _settle_quietly(self, log) -> None:
+        try:
+            self._settle(log)
+        except UserError:
+            pass      # a write error: close() raises it
+
+    def _settle(self, log) -> None:
+        """Wait until the last trial is on disk, then report it."""
+        if log is None:
+            return
+        log.flush_wait()
+        if self._report:
+            self.out(self._report)
+            self._report = None
+
+
+def _trial_of(topic: str, raw: bytes):
+    from harness.log_channels import TOPICS, message_trial
+    if topic in TOPICS:
+        return message_trial(TOPICS[topic], raw)
+    return json.loads(raw).get("trial")
 
 
 def _truth(truth: dict | None, problem) -> dict | None:

@@ -9,35 +9,47 @@ returns the record, the frames and the ground truth.
 from __future__ import annotations
 
 from dataclasses import dataclass
+import collections
 import time
 from typing import Any
 
 import numpy as np
 
+from harness.log_channels import FRAME_RECORD, pack_frame
 
 
 class FrameBuffer:
-    """on_frame hook: one tuple per frame, appended in the tapping thread (cheap). Every
-    frame is stamped here, on one clock (time.time_ns), whatever stamp the bus gave it:
-    kernel receive times and user-space send times do not mix in one log."""
+    """on_frame hook: every frame packed (harness.log_channels.FRAME_RECORD) and appended to a
+    deque, in the tapping thread (cheap, and safe from several threads: the hot path,
+    canopen's, the heartbeats'). Every frame is stamped here, on one clock (time.time_ns),
+    whatever stamp the bus gave it: kernel receive times and user-space send times do not
+    mix in one log."""
 
     def __init__(self):
-        self.frames: list[tuple] = []
+        self._records: collections.deque = collections.deque()
+        self._pack = FRAME_RECORD.pack
 
     def __call__(self, msg, direction: str) -> None:
-        self.frames.append((time.time_ns(), direction, msg.arbitration_id, bool(msg.is_extended_id),
-                            bool(msg.is_remote_frame), msg.dlc, bytes(msg.data),
-                            bool(msg.is_error_frame)))
+        self._records.append(pack_frame(time.time_ns(), direction, msg.arbitration_id,
+                                        bool(msg.is_extended_id), bool(msg.is_remote_frame),
+                                        msg.dlc, bytes(msg.data), bool(msg.is_error_frame)))
 
-    def take(self) -> list[tuple]:
-        out, self.frames = self.frames, []
-        return out
+    def raw(self, direction: str, arb_id: int, data: bytes) -> None:
+        """A standard data frame straight from a port (can_bridge.ports)."""
+        self._records.append(self._pack(time.time_ns(), arb_id, direction == "tx", len(data), data))
+
+    def take(self) -> bytes:
+        """The frames since the last take (FRAME_RECORDs), and forget them: exactly the ones
+        counted here, whatever other threads append meanwhile."""
+        d = self._records
+        pop = d.popleft
+        return b"".join([pop() for _ in range(len(d))])
 
 
 @dataclass
 class TrialData:
     record: Any              # can_bridge.controller_node.RunRecord
-    frames: list             # FrameBuffer tuples since the last trial (its set-up included)
+    frames: bytes            # FrameBuffer records since the last trial (its set-up included)
     truth: dict | None       # ground truth arrays (x (M, 6), counter) or None
     t0_ns: int
     t0_perf: float

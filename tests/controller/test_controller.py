@@ -10,7 +10,7 @@ from controller.boxqp import BoxQP, kkt_residual, make_pd, modified_cholesky, so
 from controller.direct import solve_lqr_direct
 from controller.hiloc import HILOC, HILOCSettings, OnlineStep, offline_sweep
 from controller.problem import ArmReachProblem, ArmDiscreteModel, LinearModel, LQRProblem
-from controller.sweep import BackwardScan, Linearization
+from controller.sweep import BackwardScan, Linearization, SweepData
 from harness.inprocess import LTIPlant, run_method, simulate_trial
 from plants.arm import ArmModel
 from plants.lti import LTIFamily
@@ -309,3 +309,28 @@ def test_in_process_runner_drives_the_arm_fmu():
     costs = [o.cost for _, _, o in trials]
     assert h.cost_ref < costs[0]
     assert all(np.all(np.abs(U) <= 0.2) for _, U, _ in trials)
+
+
+@pytest.mark.parametrize("scale", [0.0, 0.05, 3.0])   # none, some, most bounds active
+def test_the_online_step_is_the_exact_qp_solution_active_bounds_or_not(scale):
+    """OnlineStep answers from the unconstrained step when it is inside the box and from
+    the QP otherwise: either way the box QP's exact minimiser (piqp)."""
+    rng = np.random.default_rng(11)
+    _, prob, _ = small_lqr()
+    N, m, n = prob.N, prob.m, prob.n
+    A = rng.standard_normal((N, m, m))
+    sweep = SweepData(H=A @ np.swapaxes(A, 1, 2) + np.eye(m), K=rng.standard_normal((N, m, n)),
+                      h=rng.standard_normal((N, m)), P=np.zeros((N + 1, n, n)), p=np.zeros((N + 1, n)))
+    X = rng.standard_normal((N + 1, n))
+    U = 0.5 * rng.uniform(prob.lo, prob.hi, size=(N, m))
+    step = OnlineStep(prob, sweep, X, U, 0.7)
+    active = 0
+    for j in range(N):
+        x = X[j] + scale * rng.standard_normal(n)
+        du = step(j, x) - U[j]
+        f = 0.7 * (sweep.K[j] @ (x - X[j]) + sweep.h[j])
+        ref = piqp_box(sweep.H[j], f, prob.lo - U[j], prob.hi - U[j])
+        np.testing.assert_allclose(du, ref, atol=1e-7)
+        active += bool(np.any(np.isclose(du, prob.lo - U[j]) | np.isclose(du, prob.hi - U[j])))
+    if scale >= 3.0:
+        assert active > N // 2

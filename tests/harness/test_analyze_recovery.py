@@ -1,6 +1,7 @@
 """Reading a session log back (harness.analyze.open_log) from a file cut at any byte:
 every trial wholly before the cut is complete, none after it, the metadata is there once
-the header records are, and every message validates against its channel's JSON schema.
+the header records are, and every message decodes with its channel's own schema (protobuf
+from the stored FileDescriptorSet, or JSON Schema).
 
 The truth is independent of the reader under test: the file size after each trial's
 flush (what the writer had put on disk), and the chunk offsets of mcap's own summary
@@ -21,7 +22,7 @@ from harness.mcap_log import McapLog, stamp
 CONFIG = "[task]\nT = 0.02\n[method]\nname = 'hiloc'\n"
 T0 = 1_700_000_000_000_000_000
 N = 12
-PER_TRIAL = 3 * N + 2 * (N + 1) + 1        # frames, steps, truth, summary
+PER_TRIAL = 1 + 2 * (N + 1) + 1            # one frame batch (no SYNC in it), steps, truth, summary
 PER_CHUNK = [1 + PER_TRIAL] + [PER_TRIAL] * 5 + [1]   # + the start event; the finish event
 
 
@@ -87,7 +88,8 @@ def written(tmp_path_factory):
     # the end of the last chunk written by each flush (its message index follows it)
     data_end = [max(e for s, e in chunks if s < f) for f in flushed]
     return {"path": path, "bytes": full, "meta_end": meta_end, "flushed": flushed,
-            "data_end": data_end, "chunks": chunks, "whole": open_log(path)}
+            "data_end": data_end, "chunks": chunks, "whole": open_log(path),
+            "raw": list(open_log(path).raw_records())}
 
 
 def cut_at(written, tmp_path, c):
@@ -124,8 +126,9 @@ def test_cuts_anywhere_recover_exactly_the_trials_before_the_cut(written, tmp_pa
         # a trial that was wholly flushed (file size after its flush) is always in
         assert {k for k, f in enumerate(written["flushed"]) if f <= c} <= set(got)
         # every message of every whole chunk before the cut, in file order, nothing else
-        assert len(log.raw) == sum(n for n, (_, e) in zip(PER_CHUNK, written["chunks"]) if e <= c)
-        assert log.raw == whole.raw[: len(log.raw)]
+        raw = list(log.raw_records())
+        assert len(raw) == sum(n for n, (_, e) in zip(PER_CHUNK, written["chunks"]) if e <= c)
+        assert raw == written["raw"][: len(raw)]
         assert log.metadata == whole.metadata and log.attachments == whole.attachments
         assert log.truncated and log.recovered.startswith("read "), log.recovered
         assert f" of {c} bytes" in log.recovered
@@ -139,7 +142,7 @@ def test_the_metadata_is_readable_from_every_cut_after_it(written, tmp_path):
         assert set(log.attachments) == {"config.toml", "modelDescription.xml"}
     for c in (5, 8, 20, 60, m - 1):          # inside the header records: no crash, no data
         log = cut_at(written, tmp_path, c)
-        assert log.truncated and log.trials() == [] and log.raw == [], log.recovered
+        assert log.truncated and log.trials() == [] and list(log.raw_records()) == [], log.recovered
 
 
 def test_every_byte_around_a_chunk_boundary(written, tmp_path):
@@ -170,16 +173,21 @@ def test_not_an_mcap_file(tmp_path):
         open_log(p)
 
 
-def test_every_message_validates_against_its_channels_json_schema(tmp_path):
-    """Including the non-finite values of a missed step and an aborted trial."""
+def test_every_message_decodes_with_its_channels_own_schema(tmp_path):
+    """protobuf channels with the protobuf library and the FileDescriptorSet the file
+    stores, JSON channels with jsonschema; the decoded values are the bundle's, including
+    the non-finite values of a missed step and an aborted trial."""
     import jsonschema
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+    from google.protobuf.unknown_fields import UnknownFieldSet
     from mcap.stream_reader import StreamReader
     from mcap.records import Channel, Schema, Message
 
     path = tmp_path / "schema.mcap"
     log = McapLog(path, CONFIG, {"method": "hiloc"}, b"<x/>")
     log.put(*event(T0 - 1, "start"))
-    log.put_trial(bundle(0, nan=True))
+    b0 = bundle(0, nan=True)
+    log.put_trial(b0)
     log.put("/trial/summary", T0 + N * 10**6, summary(0))
     log.put_trial(bundle(1, nan=True))
     log.put("/trial/summary", T0 + 10**9 + N * 10**6, summary(1, aborted=True))
@@ -189,33 +197,67 @@ def test_every_message_validates_against_its_channels_json_schema(tmp_path):
     log.put(*event(T0 + 10**10, "finish"))
     log.close()
 
-    schemas, channels, seen, validators = {}, {}, {}, {}
+    schemas, channels, seen, decoders = {}, {}, {}, {}
+    decoded: dict = {}
     with open(path, "rb") as fh:        # mcap's own stream reader: what Foxglove would see
         for rec in StreamReader(fh).records:
             if isinstance(rec, Schema):
-                assert rec.encoding == "jsonschema"
-                schemas[rec.id] = json.loads(rec.data)
+                schemas[rec.id] = rec
             elif isinstance(rec, Channel):
-                assert rec.message_encoding == "json"
-                channels[rec.id] = (rec.topic, rec.schema_id)
+                channels[rec.id] = (rec.topic, rec.schema_id, rec.message_encoding)
             elif isinstance(rec, Message):
-                topic, sid = channels[rec.channel_id]
-                if sid not in validators:
-                    cls = jsonschema.validators.validator_for(schemas[sid])
-                    cls.check_schema(schemas[sid])
-                    validators[sid] = cls(schemas[sid])
-                msg = json.loads(rec.data)
-                json.dumps(msg, allow_nan=False)    # strict JSON: no NaN literals
-                errors = list(validators[sid].iter_errors(msg))
-                assert not errors, (topic, msg, [e.message for e in errors])
+                topic, sid, enc = channels[rec.channel_id]
+                sch = schemas[sid]
+                if sid not in decoders:
+                    if enc == "protobuf":
+                        assert sch.encoding == "protobuf"
+                        pool = descriptor_pool.DescriptorPool()
+                        for f in descriptor_pb2.FileDescriptorSet.FromString(sch.data).file:
+                            pool.Add(f)
+                        cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(sch.name))
+                        decoders[sid] = cls.FromString
+                    else:
+                        assert enc == "json" and sch.encoding == "jsonschema"
+                        js = json.loads(sch.data)
+                        v = jsonschema.validators.validator_for(js)
+                        v.check_schema(js)
+                        validator = v(js)
+
+                        def check(data, validator=validator, topic=topic):
+                            msg = json.loads(data)
+                            json.dumps(msg, allow_nan=False)    # strict JSON: no NaN literals
+                            errors = list(validator.iter_errors(msg))
+                            assert not errors, (topic, msg, [e.message for e in errors])
+                            return msg
+                        decoders[sid] = check
+                m = decoders[sid](rec.data)
+                if enc == "protobuf":     # nothing the schema does not name
+                    assert len(UnknownFieldSet(m)) == 0, topic
+                decoded.setdefault(topic, []).append(m)
                 seen[topic] = seen.get(topic, 0) + 1
-    assert seen == {"/session/event": 3, "/can/frame": 6 * N, "/controller/step": 2 * (N + 1),
+    assert seen == {"/session/event": 3, "/can/frames": 2, "/controller/step": 2 * (N + 1),
                     "/plant/truth": 2 * (N + 1), "/trial/summary": 2}
+    # the values, as protobuf decodes them, are the bundle's
+    steps = [m for m in decoded["/controller/step"] if m.trial == 0]
+    assert [m.j for m in steps] == list(range(N + 1)) and steps[-1].final
+    x = np.array([list(m.x) for m in steps])
+    assert np.array_equal(x, b0["x"], equal_nan=True)
+    assert np.array_equal(np.array([list(m.u_sent) for m in steps[:N]]), b0["u_sent"])
+    assert np.allclose(np.array([list(m.dx) for m in steps]), b0["x"] - b0["x_ref"], equal_nan=True)
+    assert [list(m.enc_raw) for m in steps] == b0["enc_raw"].tolist()
+    assert np.isnan(steps[3].compute_us) and steps[3].miss and not steps[2].miss
+    fr = decoded["/can/frames"][0]
+    assert fr.trial == 0 and list(fr.t_ns) == [f[0] for f in b0["frames"]]
+    assert list(fr.id) == [f[2] for f in b0["frames"]] and list(fr.dlc) == [4] * (3 * N)
+    assert list(fr.flags) == [(f[1] == "tx") | f[7] << 3 for f in b0["frames"]]
+    assert fr.data == b"".join(f[6] for f in b0["frames"])
+    truth = [m for m in decoded["/plant/truth"] if m.trial == 0]
+    assert np.array_equal([list(m.q) for m in truth], b0["truth"]["q"])
+    assert [m.y_E for m in truth] == b0["truth"]["y_E"].tolist()
     # what the readers of the log see of the non-finite values
     got = open_log(path)
     trials = got.trials()
     assert [t["complete"] for t in trials] == [True, False]       # trial 1 was aborted
     assert trials[1]["summary"].get("cost") is None and trials[1]["summary"]["aborted"]
     step3 = trials[0]["steps"][3]
-    assert step3["x"] == [None] * 6 and "compute_us" not in step3 and step3["miss"]
-    assert np.isnan(trials[0]["X"][3]).all()
+    assert np.isnan(step3["x"]).all() and np.isnan(step3["compute_us"]) and step3["miss"]

@@ -327,11 +327,13 @@ def wait(name):
 
 HOLD = WAIT + textwrap.dedent("""
     import harness.session as session
-    real = session.Session._one_trial
-    def one_trial(self, *a):
-        real(self, *a)
-        wait("go")               # held here until the test has read the trial's line
-    session.Session._one_trial = one_trial
+    real = session.Session._settle
+    def settle(self, *a):
+        line = self._report
+        real(self, *a)           # the last trial on disk, its line printed
+        if line:
+            wait("go")           # held here until the test has read the trial's line
+    session.Session._settle = settle
     from harness.cli import main
     sys.exit(main(sys.argv[1:]))
 """)

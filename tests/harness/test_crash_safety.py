@@ -1,5 +1,6 @@
 """A real session's log survives what a real rig does to it: cut at random bytes, `kill -9`
-of `hil run` mid-session; every completed trial is recovered, and resume continues."""
+of `hil run` mid-session (its writer process then finishes the file); every completed
+trial is recovered, and resume continues."""
 from __future__ import annotations
 
 import os
@@ -7,6 +8,7 @@ import random
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -24,14 +26,16 @@ def real_log(tmp_path_factory):
     """A 4-trial session, and the file size when each trial's flush returned."""
     tmp = tmp_path_factory.mktemp("real")
     sizes = []
-    flush = McapLog.flush
+    flush_wait = McapLog.flush_wait
 
     def recording(self):
-        flush(self)
-        sizes.append(os.path.getsize(self.path))
+        pending = self._pending
+        flush_wait(self)
+        if pending:
+            sizes.append(os.path.getsize(self.path))
 
     mp = pytest.MonkeyPatch()
-    mp.setattr(McapLog, "flush", recording)
+    mp.setattr(McapLog, "flush_wait", recording)
     try:
         cfg = Config().with_overrides(task={"T": 0.1}, method={"max_trials": 4, "alpha_policy": "paper"},
                                       output={"dir": str(tmp), "name": "real"},
@@ -84,8 +88,15 @@ def test_kill_9_of_hil_run_keeps_every_printed_trial(tmp_path):
                 break
     p.send_signal(signal.SIGKILL)
     p.wait()
+    # the log's writer process outlives the session: it writes what it was given, then
+    # finishes the file
+    deadline = time.monotonic() + 20
     log = open_log(tmp_path / "k9.mcap")
+    while log.truncated and time.monotonic() < deadline:
+        time.sleep(0.1)
+        log = open_log(tmp_path / "k9.mcap")
+    assert not log.truncated, log.recovered
     assert sum(t["complete"] for t in log.trials()) >= 3
     r = subprocess.run([sys.executable, "-m", "harness.cli", "analyze", str(tmp_path / "k9.mcap")],
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0 and "cut short" in r.stdout
+    assert r.returncode == 0 and "trials" in r.stdout

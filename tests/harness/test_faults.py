@@ -14,6 +14,7 @@ from can_bridge.faults import (FaultyPort, KINDS, RigFaults, Recorder, _Active, 
                                parse_faults)
 from can_bridge.rig import PlantProcess, open_rig, rig_for
 from harness.config import Config, from_dict, load_config
+from harness.log_channels import frame_tuples
 from harness.trial import FrameBuffer
 from plants.errors import UserError
 
@@ -170,7 +171,7 @@ class Run:
         after = self.plant.snapshot_stats()
         missed = [a - b for a, b in zip(after["missed_setpoints"], before["missed_setpoints"])]
         inj = rig.faults.take()
-        return rec, self.frames.take(), truth, missed, inj
+        return rec, frame_tuples(self.frames.take()), truth, missed, inj
 
 
 def rx(frames, fid=None):

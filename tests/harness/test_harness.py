@@ -65,14 +65,14 @@ def test_short_session_log_agrees_with_itself_and_the_session(tmp_path, virtual_
             assert count(0x180 + node, "rx") == N + 1       # TPDO on every SYNC
             assert count(0x190 + node, "rx") == N + 1       # encoder on every SYNC
         # every setpoint stayed in the box
-        steps = [m for m in t["steps"].values() if not m["final"]]
-        u = np.array([m["u_sent"] for m in steps])
+        steps = t["steps"][~t["steps"]["final"].astype(bool)]
+        u = steps["u_sent"]
         assert np.all(np.abs(u) <= cfg.task.u_max + 1e-12)
-        du = np.array([m["du"] for m in steps])
+        du = steps["du"]
         if t["trial"] > 0:  # the HIL-OC internals: u = u_ref + du
             prev = trials[t["trial"] - 1] if trials[t["trial"] - 1]["summary"]["accepted"] else None
             if prev is not None:
-                np.testing.assert_allclose(np.array([m["u"] for m in steps]), prev["U"] + du, atol=1e-12)
+                np.testing.assert_allclose(steps["u"], prev["U"] + du, atol=1e-12)
     costs = [o.cost for o in res.outcomes if o.accepted]
     assert costs == sorted(costs, reverse=True)
     assert {"config", "session"} <= set(log.metadata)
@@ -200,3 +200,25 @@ def test_a_missed_step_is_interpolated_and_its_setpoint_held():
     np.testing.assert_allclose(X[2], [4.0, 50.0])          # halfway between its neighbours
     np.testing.assert_allclose(U[:, 0], [1, 2, 2, 2, 5])   # the drive held its last setpoint
     assert filled == 2
+
+
+def test_bench_session_reports_every_figure_from_one_run(tmp_path, capsys):
+    """`hil bench session`: one session and an analyze child; the figures are what the
+    kept log and its summaries say."""
+    import json
+    from harness.cli import main
+    assert main(["bench", "session", "--trials", "2", "--set", "task.T=0.2",
+                 "--keep", str(tmp_path), "--json", "-"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    log = open_log(r["log"])
+    trials = log.trials()
+    assert r["trials"] == len(trials) == 2 and r["T_s"] == 0.2
+    assert r["log_mb"] == pytest.approx(Path(r["log"]).stat().st_size / 1e6)
+    walls = [t["summary"]["wall_s"] for t in trials]
+    assert r["trial_wall_s"]["max"] == pytest.approx(max(walls))
+    st = trials[1]["steps"]
+    pol = st["policy_us"][~st["final"].astype(bool)]
+    assert r["policy_in_session_us"]["p50"] == pytest.approx(float(np.median(pol)))
+    assert 0 < r["encode_per_trial_s"]["p50"] < r["session_wall_s"]
+    assert r["analyze_s"] > 0 and r["analyze_peak_mb"] > 10      # a Python process at least
+    assert r["sim_s_per_wall_s"] == pytest.approx(2 * 0.2 / r["session_wall_s"])

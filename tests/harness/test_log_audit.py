@@ -18,7 +18,9 @@ import pytest
 from can_bridge import codec, od
 from harness.analyze import open_log
 from harness.config import Config
+from harness.log_channels import TOPICS, message_class
 from harness.mcap_log import SCHEMAS
+from google.protobuf.unknown_fields import UnknownFieldSet
 from harness.session import Session
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -82,8 +84,12 @@ def test_every_message_validates_one_clock_per_log_and_per_trial_counters(tmp_pa
     log = open_log(res.path)
     validators = {t: jsonschema.Draft202012Validator(s) for t, s in SCHEMAS.items()}
     n = 0
-    for topic, t_ns, raw in log.raw:
-        validators[topic].validate(json.loads(raw))
+    for topic, t_ns, raw in log.raw_records():
+        if topic in TOPICS:      # protobuf: the library decodes it, nothing left unknown
+            m = message_class(TOPICS[topic]).FromString(raw)
+            assert len(UnknownFieldSet(m)) == 0
+        else:
+            validators[topic].validate(json.loads(raw))
         n += 1
     assert n > 1000
     for topic, msgs in log.messages.items():
@@ -91,7 +97,7 @@ def test_every_message_validates_one_clock_per_log_and_per_trial_counters(tmp_pa
         assert times == sorted(times), topic
     # in file order too: each channel's log times never step back
     last = {}
-    for topic, t_ns, _ in log.raw:
+    for topic, t_ns, _ in log.raw_records():
         assert t_ns >= last.get(topic, 0), topic
         last[topic] = t_ns
     N = log.trials()[0]["summary"]["steps"]

@@ -90,18 +90,17 @@ def test_metadata_is_on_disk_when_the_constructor_returns(tmp_path):
         log.close()
 
 
-def test_each_flush_puts_the_trial_on_disk_with_fsync(tmp_path, monkeypatch):
-    import harness.mcap_log as ml
-
-    synced = []
-    real_fsync = os.fsync
-    monkeypatch.setattr(ml.os, "fsync", lambda fd: (synced.append(fd), real_fsync(fd)))
+def test_each_flush_puts_the_trial_on_disk(tmp_path):
     path = tmp_path / "f.mcap"
     log = new_log(path)
-    n0 = len(synced)
     for k in range(4):
-        log_trial(log, k)
-        assert len(synced) == n0 + k + 1              # one fsync per flush
+        if k % 2:
+            log_trial(log, k)
+        else:                                         # as the session: ask now, wait later
+            log.put_trial(fake_bundle(k))
+            log.put("/trial/summary", T0 + k * 10**9 + 20 * 10**6, fake_summary(k))
+            log.flush_begin()
+            log.flush_wait()
         got = open_log(path)                          # while the writer is still open
         assert complete(got) == list(range(k + 1)), got.recovered
         assert got.truncated and "cut between records" in got.recovered
@@ -112,30 +111,25 @@ def test_each_flush_puts_the_trial_on_disk_with_fsync(tmp_path, monkeypatch):
     assert not got.truncated and got.recovered.endswith("complete")
     assert complete(got) == [0, 1, 2, 3]
     assert [m["kind"] for _, m in got.topic("/session/event")] == ["finish"]
+    assert len(log.encode_s) == 4 and all(t > 0 for t in log.encode_s)
 
 
-def test_a_failing_write_releases_flush_and_close_with_one_line(tmp_path):
+def test_a_dead_writer_is_a_one_line_error_at_the_next_flush_and_close(tmp_path):
     path = tmp_path / "e.mcap"
     log = new_log(path)
     log_trial(log, 0)
     log_trial(log, 1)
-
-    def full(*_a, **_k):
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-
-    log._w.flush = full                 # the next chunk cannot be written
-    log.put_trial(fake_bundle(2))
+    os.kill(log._proc.pid, signal.SIGKILL)   # the writer process dies (OOM killer, a bug)
+    log._proc.wait(timeout=10)
     t = time.monotonic()
     with pytest.raises(UserError) as e:
+        log.put_trial(fake_bundle(2))
         log.flush()
     msg = str(e.value)
-    assert msg == f"log {path}: cannot write (No space left on device)" and "\n" not in msg
-    log_trial_after = lambda: (log.put_trial(fake_bundle(3)), log.flush())
-    with pytest.raises(UserError, match="No space left"):
-        log_trial_after()               # the error stays; nothing more is written
-    with pytest.raises(UserError, match="No space left"):
+    assert msg == f"log {path}: the writer process stopped" and "\n" not in msg
+    with pytest.raises(UserError, match="writer process stopped"):
         log.close()
-    assert time.monotonic() - t < 5 and not log._thread.is_alive()
+    assert time.monotonic() - t < 5
     got = open_log(path)
     assert complete(got) == [0, 1] and got.truncated
 
@@ -150,21 +144,26 @@ def test_an_unwritable_file_is_a_user_error_at_once():
 # ---- child processes: kill -9 and a file-size limit ---------------------------------------
 
 def _child(mode: str, path: str) -> int:
-    log = new_log(path)
     if mode == "kill":
+        log = new_log(path)
+        print(f"writer {log._proc.pid}", flush=True)
         k = 0
         while True:            # until killed; bigger trials so the kill lands mid-write
             log_trial(log, k, N=400)
             print(f"flushed {k + 1}", flush=True)
             k += 1
-    # mode "fsize": two trials, then a limit a few kB past the end of the file
+    # mode "fsize": a limit a few kB past the end of a file of two trials (the writer
+    # process inherits it); the same trials written once to measure that size
+    dry = new_log(path + ".dry")
+    for k in range(2):
+        log_trial(dry, k, N=400)
+    limit = os.path.getsize(path + ".dry") + 3000
+    dry.close()
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)   # write() then fails with EFBIG
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+    log = new_log(path)
     try:
         for k in range(6):
-            if k == 2:
-                limit = os.path.getsize(path) + 3000
-                resource.setrlimit(resource.RLIMIT_FSIZE,
-                                   (limit, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
             log_trial(log, k, N=400)
             print(f"flushed {k + 1}", flush=True)
         log.close()
@@ -184,17 +183,23 @@ def _spawn(mode: str, path: Path) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def test_kill_9_after_three_flushes_keeps_those_trials(tmp_path):
-    path = tmp_path / "k.mcap"
+def _kill_after_three_flushes(path: Path, writer_too: bool):
     p = _spawn("kill", path)
-    flushed = 0
+    flushed = writer = 0
     try:
         deadline = time.monotonic() + 30
         while flushed < 3 and time.monotonic() < deadline:
             line = p.stdout.readline()
             if not line:
                 break
-            flushed = int(line.split()[1])
+            key, value = line.split()
+            if key == "writer":
+                writer = int(value)
+            else:
+                flushed = int(value)
+        assert writer > 0, "the child did not name its writer process"
+        if writer_too:        # both at once: the file is cut wherever the writer was
+            os.kill(writer, signal.SIGKILL)
         p.send_signal(signal.SIGKILL)
         p.wait(timeout=10)
     finally:
@@ -202,13 +207,39 @@ def test_kill_9_after_three_flushes_keeps_those_trials(tmp_path):
             p.kill()
     assert flushed >= 3, p.stderr.read()
     assert p.returncode == -signal.SIGKILL
-    got = open_log(path)
+    return writer
+
+
+def _check_flushed_trials(got) -> None:
     done = complete(got)
     assert done[:3] == [0, 1, 2] and done == list(range(len(done))), got.recovered
-    assert got.truncated and got.metadata["config"] == {"toml": CONFIG}
+    assert got.metadata["config"] == {"toml": CONFIG}
     for t in got.trials():
         if t["complete"]:
             assert t["X"].shape == (401, 6) and t["U"].shape == (400, 3)
+
+
+def test_kill_9_of_the_session_keeps_every_flushed_trial_and_the_writer_finishes_the_file(tmp_path):
+    path = tmp_path / "k.mcap"
+    writer = _kill_after_three_flushes(path, writer_too=False)
+    deadline = time.monotonic() + 20          # the orphaned writer: end of its pipe, then done
+    while time.monotonic() < deadline:
+        try:
+            os.kill(writer, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.05)
+    got = open_log(path)
+    assert not got.truncated, got.recovered
+    _check_flushed_trials(got)
+
+
+def test_kill_9_of_the_session_and_its_writer_keeps_every_flushed_trial(tmp_path):
+    path = tmp_path / "k2.mcap"
+    _kill_after_three_flushes(path, writer_too=True)
+    got = open_log(path)
+    assert got.truncated
+    _check_flushed_trials(got)
 
 
 def test_file_size_limit_is_a_one_line_user_error(tmp_path):

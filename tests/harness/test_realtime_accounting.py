@@ -131,7 +131,8 @@ def test_a_session_logs_the_injected_misses(tmp_path, virtual_bus, monkeypatch):
     assert [t["complete"] for t in trials] == [True, True]
     total = 0
     for t, steps_late in zip(trials, delayed):
-        flags = {j: bool(m["miss"]) for j, m in t["steps"].items() if not m["final"]}
+        st = t["steps"]
+        flags = {int(j): bool(m) for j, m, f in zip(st["j"], st["miss"], st["final"]) if not f}
         for j in steps_late:
             assert flags[j] and flags[j + 1] and flags[j + 2], j
         assert np.all(np.isfinite(t["X"])) and np.all(np.isfinite(t["U"]))
@@ -145,7 +146,8 @@ def test_the_trial_summary_counts_every_missed_step(tmp_path, virtual_bus, monke
     if delayed[0] != [N - 3]:
         pytest.skip(f"no policy call at step {N - 3} (answer late): the host is too loaded")
     (t,) = log.trials()
-    flags = sum(bool(m["miss"]) for m in t["steps"].values() if not m["final"])
+    st = t["steps"]
+    flags = int(np.count_nonzero(st["miss"] & ~st["final"].astype(bool)))
     assert t["summary"]["misses"] == flags
 
 

@@ -9,6 +9,7 @@ import pytest
 
 from can_bridge import codec
 from harness.analyze import open_log
+from harness.log_channels import decode_frames, encode_frames, frame_tuples, message_trial
 from harness.cli import main
 from harness.config import Config
 from harness.replay import ScaledPolicy, replay, play_onto
@@ -67,15 +68,18 @@ def test_changed_inputs_diverge_where_they_were_changed(logs, tmp_path):
     log = open_log(logs[0])
     out = McapLog(tmp_path / "moved.mcap", log.metadata["config"]["toml"], {"k": "v"})
     syncs = -1
-    for topic, t, raw in log.raw:
-        m = json.loads(raw)
-        if topic == "/can/frame" and m["trial"] == 2:
-            if m["dir"] == "tx" and m["id"] == codec.SYNC_ID:
+    for topic, t, raw in log.raw_records():
+        if topic == "/can/frames" and message_trial("CanFrames", raw) == 2:   # one SYNC cycle
+            frames = frame_tuples(decode_frames([raw]))
+            if frames[0][1] == "tx" and frames[0][2] == codec.SYNC_ID:
                 syncs += 1
-            if syncs == 40 and m["dir"] == "rx" and m["id"] == 0x191:
-                e = codec.decode_encoder(bytes(m["data"]))
-                m["data"] = list(codec.encode_encoder(codec.ssi_word((e.angle + 100) % 4096), e.counter))
-                raw = json.dumps(m).encode()
+            if syncs == 40:
+                for i, f in enumerate(frames):
+                    if f[1] == "rx" and f[2] == 0x191:
+                        e = codec.decode_encoder(f[6])
+                        data = codec.encode_encoder(codec.ssi_word((e.angle + 100) % 4096), e.counter)
+                        frames[i] = f[:6] + (data,) + f[7:]
+                [(t, raw)] = encode_frames(2, frames)
         out.put_raw(topic, t, raw)
     out.close()
     r = replay(tmp_path / "moved.mcap", 2)

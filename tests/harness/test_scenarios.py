@@ -7,6 +7,7 @@ import xml.etree.ElementTree as ET
 import pytest
 
 from harness.analyze import open_log
+from harness.log_channels import decode_frames, encode_frames, frame_tuples, message_trial
 from harness.cli import main
 from harness.testing import SUITE, collect, load_scenario, scenario_from_dict
 from harness.verdicts import ERROR, FAIL, PASS, EXPECTATIONS, judge, parse_expectation
@@ -167,11 +168,14 @@ def test_a_log_missing_frames_fails_all_frames_logged(suite_run, tmp_path):
     log = open_log(tmp / "logs" / "aborts.mcap")
     out = McapLog(tmp_path / "holes.mcap", log.metadata["config"]["toml"], {"k": "v"})
     dropped = 0
-    for topic, t, raw in log.raw:
-        m = json.loads(raw)
-        if topic == "/can/frame" and m["trial"] == 0 and m["dir"] == "tx" and m["id"] == 0x080 and dropped < 3:
-            dropped += 1
-            continue
+    for topic, t, raw in log.raw_records():
+        if topic == "/can/frames" and message_trial("CanFrames", raw) == 0 and dropped < 3:
+            frames = frame_tuples(decode_frames([raw]))
+            if frames[0][1] == "tx" and frames[0][2] == 0x080:   # drop this cycle's SYNC
+                dropped += 1
+                [(t, raw)] = encode_frames(0, frames[1:]) or [(t, None)]
+                if raw is None:
+                    continue
         out.put_raw(topic, t, raw)
     out.close()
     v = verdict(tmp_path / "holes.mcap", "all_frames_logged")

@@ -1,0 +1,162 @@
+"""`hil bench session`: the speed of a whole logged session, measured in one run.
+
+One default session (virtual bus, lockstep, the built-in task, or --config/--set) writes
+its log to a temporary folder; then `hil analyze` reads it in a child process. Reported:
+
+    sim s per wall s     simulated seconds (trials x T) per second of the session's wall time;
+                         also per trial loop alone (T / the trial's wall time)
+    trial wall           p50/max of one trial over the wire (reset, enable, N steps, disable)
+    sweep                p50 of the offline step between trials (HIL-OC's sweep)
+    encoding per trial   p50/max of the log writer's encoding and writing of one trial
+    policy in session    p50/p99 of the policy call alone, every step of the trials after the
+                         first (HIL-OC's QP), against the same calls out of the session: the
+                         last trial's policy rebuilt from the log (as `hil replay` does) and
+                         called on the states that trial measured, timed in this run
+    compute in session   p50/p99 of answer complete -> setpoints ready (judge, estimate, policy)
+    log per trial        file size / trials
+    analyze              wall time and peak memory (max RSS) of `hil analyze LOG`
+
+No assertions: these machines are shared and noisy; ratios measured in one run hold best.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _pcts(a) -> dict:
+    a = np.asarray(a, float)
+    a = a[np.isfinite(a)]
+    if not len(a):
+        return {"p50": float("nan"), "p99": float("nan"), "max": float("nan")}
+    return {"p50": float(np.median(a)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+def analyze_child(log: Path) -> dict:
+    """`hil analyze LOG` in a child process: its wall time and peak RSS."""
+    code = "import sys; from harness.cli import main; sys.exit(main(sys.argv[1:]))"
+    t = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-c", code, "analyze", str(log)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t
+    err = proc.stderr.read().decode(errors="replace").strip()
+    proc.stderr.close()
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode:
+        raise RuntimeError(f"hil analyze {log} failed ({proc.returncode}): {err}")
+    return {"s": wall, "peak_mb": usage.ru_maxrss / 1024}   # ru_maxrss: KiB on Linux
+
+
+def policy_alone(config, log, k: int, rounds: int = 3) -> dict:
+    """The session's own policy of trial k out of the session: the method rebuilt from the
+    log (as `hil replay` does), its policy called on the states trial k measured."""
+    from harness.replay import rebuild
+
+    method, _ = rebuild(config, log, k)
+    policy = method.next_policy()
+    X = next(t for t in log.trials() if t["trial"] == k)["steps"]["x"]
+    clock = time.perf_counter_ns
+    times = []
+    for _ in range(rounds):
+        for j in range(len(X) - 1):
+            x = X[j]
+            t0 = clock()
+            policy(j, x)
+            times.append(clock() - t0)
+    return _pcts(np.asarray(times, float) / 1e3)
+
+
+def run(config, out_dir: Path, keep: bool = False) -> dict:
+    from harness.analyze import open_log
+    from harness.session import Session
+
+    t = time.perf_counter()
+    result = Session(config, out_dir / "bench-session.mcap", out=lambda *a: None, overwrite=True).run()
+    wall = time.perf_counter() - t
+    log = open_log(result.path)
+    trials = [t for t in log.trials() if t["summary"]]
+    T = config.task.T
+    walls = [t["summary"]["wall_s"] for t in trials]
+    policy, compute = [], []
+    for t in trials[1:] or trials:
+        st = t["steps"][~t["steps"]["final"].astype(bool)]
+        policy.append(st["policy_us"])
+        compute.append(st["compute_us"])
+    size = result.path.stat().st_size
+    an = analyze_child(result.path)
+    alone = policy_alone(config, log, trials[-1]["trial"]) if len(trials) > 1 else _pcts([])
+    pol = _pcts(np.concatenate(policy)) if policy else _pcts([])
+    return {
+        "trials": len(trials), "T_s": T, "session_wall_s": wall,
+        "sim_s_per_wall_s": len(trials) * T / wall,
+        "loop_sim_s_per_wall_s": T / float(np.median(walls)) if walls else float("nan"),
+        "trial_wall_s": _pcts(walls),
+        "sweep_ms": _pcts([t["summary"]["sweep_ms"] for t in trials[1:]]),
+        "encode_per_trial_s": _pcts(result.encode_s),
+        "policy_in_session_us": pol, "policy_alone_us": alone,
+        "policy_ratio": pol["p50"] / alone["p50"] if alone["p50"] else float("nan"),
+        "compute_in_session_us": _pcts(np.concatenate(compute)) if compute else _pcts([]),
+        "log_mb_per_trial": size / 1e6 / max(len(trials), 1), "log_mb": size / 1e6,
+        "analyze_s": an["s"], "analyze_peak_mb": an["peak_mb"],
+        "best_cost": result.best_cost, "log": str(result.path) if keep else None,
+    }
+
+
+def print_table(r: dict) -> None:
+    def p(d, unit, scale=1.0, fmt=".1f"):
+        return f"p50 {d['p50'] * scale:{fmt}} {unit}, p99 {d['p99'] * scale:{fmt}}, max {d['max'] * scale:{fmt}}"
+    rows = [
+        ("trials x T", f"{r['trials']} x {r['T_s']:g} s in {r['session_wall_s']:.2f} s of wall time"),
+        ("sim s per wall s", f"{r['sim_s_per_wall_s']:.2f} (session), {r['loop_sim_s_per_wall_s']:.2f} (one trial's loop)"),
+        ("trial wall", p(r["trial_wall_s"], "s", fmt=".3f")),
+        ("sweep", p(r["sweep_ms"], "ms")),
+        ("encoding per trial", p(r["encode_per_trial_s"], "s", fmt=".3f")),
+        ("policy in session", p(r["policy_in_session_us"], "us")),
+        ("policy alone", p(r["policy_alone_us"], "us") + f"  (in session / alone: {r['policy_ratio']:.2f})"),
+        ("compute in session", p(r["compute_in_session_us"], "us")),
+        ("log per trial", f"{r['log_mb_per_trial']:.2f} MB ({r['log_mb']:.1f} MB in all)"),
+        ("analyze", f"{r['analyze_s']:.2f} s, peak {r['analyze_peak_mb']:.0f} MB"),
+    ]
+    w = max(len(k) for k, _ in rows)
+    for k, v in rows:
+        print(f"{k:<{w}}  {v}")
+
+
+def register(bsub) -> None:
+    b = bsub.add_parser("session", help="speed of a whole logged session: sim s per wall s, encoding, "
+                                          "policy in session, log size, analyze time and memory",
+                        description="One session (default: the built-in task, 30 trials, virtual bus, "
+                                    "lockstep) and `hil analyze` of its log, measured in one run.")
+    b.add_argument("--config", metavar="FILE", help="TOML configuration (default: the built-in one)")
+    b.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override one field")
+    b.add_argument("--trials", type=int, default=None, help="trial budget (default: the configuration's)")
+    b.add_argument("--keep", metavar="DIR", default=None, help="keep the log in DIR (default: a temporary folder)")
+    b.add_argument("--json", default=None, metavar="FILE", help="write the figures as JSON (- for stdout)")
+    b.set_defaults(func=_cmd)
+
+
+def _cmd(args) -> int:
+    from harness.config import load_config
+
+    cfg = load_config(args)      # --config, --set, --trials
+    if args.keep:
+        Path(args.keep).mkdir(parents=True, exist_ok=True)
+        r = run(cfg, Path(args.keep), keep=True)
+    else:
+        with tempfile.TemporaryDirectory(prefix="hil-bench-session-") as d:
+            r = run(cfg, Path(d))
+    if args.json == "-":
+        print(json.dumps(r, indent=2))
+        return 0
+    print_table(r)
+    if args.json:
+        Path(args.json).write_text(json.dumps(r, indent=2))
+    return 0
