@@ -23,7 +23,7 @@ from mcap.exceptions import EndOfFile
 from mcap.opcode import Opcode
 
 from harness.log_channels import (FLAG_ERROR, FLAG_TX, FRAME_DTYPE, TOPICS as BINARY, decode_fixed,
-                                  decode_frames, frame_dicts, layout)
+                                  decode_frames, frame_dicts)
 from plants.errors import UserError
 
 
@@ -89,14 +89,14 @@ class Log:
         summaries = {m["trial"]: (t, m) for t, m in self.topic("/trial/summary")}
         out = []
         for k in sorted(set(self.steps) | set(summaries)):
-            st = self.steps.get(k, np.zeros(0, layout("ControllerStep")[0]))
+            st = self.steps.get(k, np.zeros(0, [("j", "<u4"), ("final", "u1")]))
             t_sum, summ = summaries.get(k, (None, None))
             N = int(st["j"][-1]) if len(st) else 0
             complete = (summ is not None and not summ.get("aborted") and summ.get("cost") is not None
                         and len(st) == N + 1 and bool(np.array_equal(st["j"], np.arange(N + 1)))
                         and bool(st["final"][-1]))
             X = U = None
-            if complete:
+            if complete and "x" in st.dtype.names and "u_sent" in st.dtype.names:
                 X = np.array(st["x"], float)
                 U = np.array(st["u_sent"][:N], float)
             out.append({"trial": k, "summary": summ, "summary_t": t_sum, "complete": complete,
@@ -200,11 +200,14 @@ def _decode_json(datas: list[bytes], topics: list[str]) -> list:
     return out
 
 
-def _with_time(rows: np.ndarray, times: list) -> np.ndarray:
-    """Rows of a fixed layout with their log times in an extra `_log_time` column."""
-    dt = np.dtype(rows.dtype.descr + [("_log_time", "<i8")])
+def _with_time(rows: np.ndarray, times: list, columns: tuple | None = None) -> np.ndarray:
+    """Rows of a fixed layout (the fields `columns`, else all but the tags; always trial and
+    j) with their log times in an extra `_log_time` column."""
+    names = [k for k in rows.dtype.names if not k.startswith("_")
+             and (columns is None or k in columns or k in ("trial", "j"))]
+    dt = np.dtype([(k, rows.dtype.fields[k][0]) for k in names] + [("_log_time", "<i8")])
     out = np.empty(len(rows), dt)
-    for k in rows.dtype.names:
+    for k in names:
         out[k] = rows[k]
     out["_log_time"] = times
     return out
@@ -338,9 +341,15 @@ def _stream(p: Path, log: Log, topics: set | None = None):
                      + (reason if log.truncated else "complete"))
 
 
-def open_log(path: str | Path) -> Log:
+SUMMARY_COLUMNS = ("j", "final", "miss", "compute_us", "slack_us", "policy_us")
+
+
+def open_log(path: str | Path, columns: tuple | None = None, truth: bool = True) -> Log:
     """Every complete record of an MCAP session log, in file order, from a file cut anywhere
-    (one streaming pass; see Log)."""
+    (one streaming pass; see Log). `columns`: keep only these of the steps (then trials()
+    has X and U only if "x" and "u_sent" are kept), e.g. SUMMARY_COLUMNS for summarize:
+    ~100 kB a trial instead of ~1.3 MB; `truth=False`: no ground truth kept."""
+    keep_truth = truth
     p = Path(path)
     if not p.is_file():
         raise UserError(f"log not found: {p}")
@@ -352,11 +361,11 @@ def open_log(path: str | Path) -> Log:
         json_part = [(topic, t, d) for topic, t, d in batch if topic not in BINARY]
         try:
             decoded = _decode_json([d for _, _, d in json_part], [topic for topic, _, _ in json_part])
-            for kind, dest in ((STEP_TOPIC, steps), (TRUTH_TOPIC, truth)):
+            for kind, dest, cols in ((STEP_TOPIC, steps, columns), (TRUTH_TOPIC, truth, None)):
                 sel = [(t, d) for topic, t, d in batch if topic == kind]
-                if sel:
+                if sel and (kind == STEP_TOPIC or keep_truth):
                     rows = _with_time(decode_fixed(BINARY[kind], [d for _, d in sel], log.schemas.get(kind)),
-                                      [t for t, _ in sel])
+                                      [t for t, _ in sel], cols)
                     for k in np.unique(rows["trial"]).tolist():
                         dest.setdefault(k, []).append(rows[rows["trial"] == k])
             datas = [d for topic, _, d in batch if topic == FRAMES_TOPIC]

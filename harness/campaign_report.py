@@ -85,7 +85,7 @@ def _summaries(path: Path) -> list[dict]:
         return _indexed(path, "/trial/summary")
     except Exception:   # cut, or written otherwise: the reader that follows any file
         from harness.analyze import open_log
-        return [m for _, m in open_log(path).topic("/trial/summary")]
+        return [m for _, m in open_log(path, columns=("final",), truth=False).topic("/trial/summary")]
 
 
 def _indexed(path: Path, topic: str) -> list[dict]:

@@ -230,8 +230,9 @@ def _config_show(args):
 
 @file_errors
 def _analyze(args):
-    from harness.analyze import open_log, plot_session, print_summary, summarize
-    log = open_log(args.log)
+    from harness.analyze import SUMMARY_COLUMNS, open_log, plot_session, print_summary, summarize
+    # the summary needs a few columns of the steps; the plots their states and controls
+    log = open_log(args.log) if args.plot else open_log(args.log, SUMMARY_COLUMNS, truth=False)
     s = summarize(log)
     with report_stream(args.json) as stdout:
         print_summary(s)

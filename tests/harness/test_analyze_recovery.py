@@ -261,3 +261,13 @@ def test_every_message_decodes_with_its_channels_own_schema(tmp_path):
     assert trials[1]["summary"].get("cost") is None and trials[1]["summary"]["aborted"]
     step3 = trials[0]["steps"][3]
     assert np.isnan(step3["x"]).all() and np.isnan(step3["compute_us"]) and step3["miss"]
+
+
+def test_the_summary_from_the_few_columns_it_needs_equals_the_full_one(written):
+    """`hil analyze` without --plot keeps only SUMMARY_COLUMNS of the steps, no truth."""
+    from harness.analyze import SUMMARY_COLUMNS, summarize
+    full = summarize(open_log(written["path"]))
+    light_log = open_log(written["path"], SUMMARY_COLUMNS, truth=False)
+    light = summarize(light_log)
+    assert json.dumps(light, default=str) == json.dumps(full, default=str)
+    assert light_log.truth == {} and set(light_log.steps[0].dtype.names) == set(SUMMARY_COLUMNS) | {"trial", "_log_time"}
