@@ -5,7 +5,11 @@
                overhead = decode + encode + send + receive at both ends, context switches
                included) and with the FMU (closed-loop steps per second); a trivial policy
     realtime   SYNC at 1 kHz for --seconds (default 10) with the PD demo: deadline misses,
-               SYNC period error p50/p99/max, slack, plant answer latency
+               SYNC period error p50/p99/max (on SocketCAN from the kernel timestamps of an
+               independent socket), slack, plant answer latency, and beside the run a
+               probe process (can_bridge.rt_probe) that measures the host's own pauses;
+               --sync kernel|loop, --rx inline|thread, --trim S: the [wire] fields;
+               --strict: the default watchdogs (an abort is what a session would see)
     estimator  velocity-estimate error against the FMU's true qd (in-process ground truth)
                during the PD demo, for several estimators and bandwidths
 
@@ -27,7 +31,7 @@ from typing import Optional
 
 import numpy as np
 
-from can_bridge.settings import EstimatorName, Scheduling, Sensing, Timing
+from can_bridge.settings import EstimatorName, RxPath, Scheduling, Sensing, SyncSource, Timing
 from plants.fields import choices
 
 
@@ -71,15 +75,18 @@ def bench_codec(n: int = 20000) -> dict:
     return out
 
 
-def _rig(bus: str, period: float = 1e-3, null: bool = False, **controller):
+def _rig(bus: str, period: float = 1e-3, null: bool = False, wire: Optional[dict] = None,
+         strict: bool = False, **controller):
     """A plant (thread on virtual, process otherwise) and a connected controller. Timing is
     measured here, not the watchdogs: a host hiccup of > 10 periods would otherwise fault
-    the drives (RPDO timeout) and end the measurement, hence the huge RPDO timeout."""
+    the drives (RPDO timeout) and end the measurement, hence the huge RPDO timeout (unless
+    `strict`: the [wire] defaults)."""
     from can_bridge.rig import open_rig, rig_for
     from plants.params import X0
 
-    rig = open_rig(rig_for(bus, wire={"bandwidth": 50.0}, period=period, x0=X0,
-                           rpdo_timeout=100000, null_plant=null, controller=controller))
+    relax = {} if strict else {"rpdo_timeout": 100000}
+    rig = open_rig(rig_for(bus, wire={"bandwidth": 50.0, **(wire or {})}, period=period, x0=X0,
+                           null_plant=null, controller=controller, **relax))
     try:
         rig.ctl.reset_plant(X0)
     except BaseException:
@@ -125,27 +132,100 @@ def bench_wire(bus: str, n: int = 3000) -> dict:
     return out
 
 
-def bench_realtime(bus: str, seconds: float = 10.0, period: float = 1e-3) -> dict:
+def bench_realtime(bus: str, seconds: float = 10.0, period: float = 1e-3, *, sync: str = "auto",
+                   rx: str = "inline", trim: float = 0.0, strict: bool = False,
+                   probe: bool = True) -> dict:
+    from can_bridge.bus import parse_spec
     from controller.pd import PDStep
     from plants.params import X0
 
-    s = _rig(bus, period=period, timing=Timing.REALTIME, max_missed=100000)
+    spec = parse_spec(bus)
+    wire = {"sync": sync, "rx": rx, "sync_trim": trim}
+    s = _rig(bus, period=period, wire=wire, strict=strict, timing=Timing.REALTIME,
+             **({} if strict else {"max_missed": 100000}))
+    witness = probe_proc = None
+    n = int(round(seconds / period))
     try:
-        n = int(round(seconds / period))
+        if spec.is_socketcan:
+            from can_bridge.rt_probe import Witness
+            witness = Witness(spec.channel)
+        if probe:
+            probe_proc = _start_probe(seconds + 0.5)
         rec = s.ctl.run(PDStep(period), n, x0_hint=X0)
     finally:
         s.close()
-    pe = rec.period_error
-    late = rec.sync_lateness
-    return {"bus": bus, "period_s": period, "steps": n, "aborted": rec.aborted,
-            "abort_reason": rec.abort_reason, "deadline_misses": int(rec.miss.sum()),
-            "miss_reasons": rec.summary()["miss_reasons"],
-            "miss_steps_first_20": np.nonzero(rec.miss)[0][:20].tolist(),
-            "sync_period_error_us": _pcts(np.abs(pe)),
-            "sync_lateness_us": _pcts(late),
-            "slack_us": _pcts(rec.slack),
-            "answer_latency_us": _pcts(rec.t_meas - rec.t_sync),
-            "frames_rx": rec.frames_rx, "frames_tx": rec.frames_tx}
+    kernel = rec.sync == "kernel"
+    out = {"bus": bus, "period_s": period, "steps": n, "sync": rec.sync,
+           "rx": rx, "trim_us": trim * 1e6, "strict": strict, "aborted": rec.aborted,
+           "abort_reason": rec.abort_reason, "deadline_misses": int(rec.miss.sum()),
+           "miss_pct": round(float(rec.miss.mean()) * 100, 3),
+           "miss_reasons": rec.summary()["miss_reasons"],
+           "miss_steps_first_20": np.nonzero(rec.miss)[0][:20].tolist(),
+           "sync_period_error_us_controller": _pcts(np.abs(rec.period_error)),
+           "slack_us": _pcts(rec.slack),
+           "answer_latency_us": _pcts(rec.t_meas - rec.t_sync),
+           "frames_rx": rec.frames_rx, "frames_tx": rec.frames_tx}
+    if not kernel:
+        out["sync_lateness_us"] = _pcts(rec.sync_lateness)
+    wit_t = None
+    if witness is not None:
+        from can_bridge.kernel_sync import epoch_offset
+        from can_bridge.rt_probe import sync_times
+        ts, counters = sync_times(witness.take())
+        witness.close()
+        wit_t = ts - epoch_offset()      # on the loop's (and the probe's) clock
+        pe = np.diff(ts) - period
+        out["sync_witness"] = {"syncs": int(len(ts)), "counters_ok": bool(np.array_equal(
+            counters, [j % 240 + 1 for j in range(len(counters))])),
+            "period_error_us": _pcts(np.abs(pe)), "mean_period_error_us": float(pe.mean() * 1e6)
+            if len(pe) else None, "over_50us_pct": float(np.mean(np.abs(pe) > 50e-6) * 100)
+            if len(pe) else None}
+    if probe_proc is not None:
+        out["probe"] = _probe_result(probe_proc, rec, wit_t, period)
+    return out
+
+
+def _start_probe(seconds: float):
+    import subprocess
+    import tempfile
+
+    raw = tempfile.NamedTemporaryFile(suffix=".npz", delete=False).name
+    proc = subprocess.Popen([sys.executable, "-m", "can_bridge.rt_probe", "--seconds", str(seconds),
+                             "--json", "--raw", raw], stdout=subprocess.PIPE, text=True)
+    proc.raw = raw
+    time.sleep(0.05)   # its start-up (imports) before the run's
+    return proc
+
+
+def _probe_result(proc, rec, wit_t, period: float) -> dict:
+    """The probe's lateness, and how much of what the run missed falls on the probe's pauses:
+    a step (or SYNC interval) is `paused` if the probe woke >= 100 us late inside it."""
+    import os
+
+    res = json.loads(proc.communicate(timeout=60)[0])
+    d = np.load(proc.raw)
+    os.unlink(proc.raw)
+    late, t0 = d["late"], float(d["t0"])
+    pause_at = t0 + np.arange(len(late)) * 1e-3
+    big = pause_at[late >= 100e-6]
+
+    def paused(starts):
+        starts = starts[np.isfinite(starts)]
+        if not len(starts) or not len(big):
+            return 0.0, 0
+        i = np.searchsorted(big, starts)
+        hit = (i < len(big)) & (big[np.minimum(i, len(big) - 1)] < starts + period)
+        return float(hit.mean() * 100), int(len(starts))
+
+    n = rec.n_steps
+    steps = rec.t_sync[:n]
+    res["steps_paused_pct"] = paused(steps)[0]
+    res["missed_steps_paused_pct"] = paused(steps[rec.miss])[0]
+    if wit_t is not None and len(wit_t) > 1:
+        bad = np.abs(np.diff(wit_t) - period) > 50e-6
+        res["sync_intervals_paused_pct"] = paused(wit_t[:-1])[0]
+        res["sync_intervals_over_50us_paused_pct"] = paused(wit_t[:-1][bad])[0]
+    return res
 
 
 def bench_estimator(seconds: float = 4.0, period: float = 1e-3) -> dict:
@@ -217,6 +297,13 @@ def main(argv: Optional[list[str]] = None) -> int:
     p.add_argument("--bus", default="virtual")
     p.add_argument("--steps", type=int, default=3000, help="steps of the lockstep benchmark")
     p.add_argument("--seconds", type=float, default=10.0, help="length of the real-time run")
+    p.add_argument("--sync", choices=choices(SyncSource), default=SyncSource.AUTO.value,
+                   help="real time: SYNC from the kernel (SocketCAN) or the loop")
+    p.add_argument("--rx", choices=choices(RxPath), default=RxPath.INLINE.value,
+                   help="real time, kernel SYNC: the controller's receive inline or on a thread")
+    p.add_argument("--trim", type=float, default=0.0, metavar="S", help="[wire] sync_trim")
+    p.add_argument("--strict", action="store_true", help="real time: the default watchdogs")
+    p.add_argument("--no-probe", action="store_true", help="real time: no pause probe beside it")
     p.add_argument("--sched", choices=choices(Scheduling), default=Scheduling.DEFAULT.value,
                    help="scheduling policy of both processes (see can_bridge.ports.set_scheduling)")
     p.add_argument("--json", action="store_true")
@@ -229,7 +316,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     if args.what in ("wire", "all"):
         results["wire"] = bench_wire(args.bus, args.steps)
     if args.what in ("realtime", "all"):
-        results["realtime"] = bench_realtime(args.bus, args.seconds)
+        results["realtime"] = bench_realtime(args.bus, args.seconds, sync=args.sync, rx=args.rx,
+                                             trim=args.trim, strict=args.strict,
+                                             probe=not args.no_probe)
     if args.what in ("estimator", "all") and args.bus == "virtual":
         results["estimator"] = bench_estimator()
     if args.json:

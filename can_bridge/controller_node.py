@@ -28,15 +28,20 @@ Timing (`timing`):
   lockstep  the next SYNC leaves as soon as the step's setpoints are sent (they precede it
             on the same socket, so the plant has them when the SYNC arrives);
             deterministic; a plant that does not answer within `measure_timeout` aborts.
-  realtime  SYNC j leaves at t0 + j T on the monotonic clock (sleep, then spin the last
+  realtime  on SocketCAN (`sync` auto or kernel) the kernel's broadcast manager sends SYNC
+            every period and each step is timed from its SYNC's kernel timestamp, its
+            deadline one interval later (`can_bridge.kernel_sync`). Elsewhere (or `sync`
+            = loop) SYNC j leaves at t0 + j T on the monotonic clock (sleep, then spin the last
             `spin` s). The answer to SYNC j is awaited until the deadline t0 + (j+1) T; a
             policy that returns after the deadline is a deadline miss: the next SYNC goes
             out first and the late setpoints after it (so they miss their cycle; the
             drive holds its previous setpoint). A missing measurement at the deadline is a
-            miss too (no policy call); `max_missed` consecutive misses abort. The SYNC
-            producer shares this thread: an overrun delays the next SYNC (recorded in
-            t_sync / period_error); the schedule itself never slips, late SYNC slots are
-            sent back to back until it is caught up.
+            miss too (no policy call); `max_missed` consecutive misses abort. The loop's
+            own SYNC producer shares its thread: an overrun delays the next SYNC (recorded
+            in t_sync / period_error); the schedule itself never slips, late SYNC slots are
+            sent back to back until it is caught up. The kernel's does not wait for the
+            loop: an overrun makes the steps it spans late (the drives' RPDO watchdog is
+            what stops a stalled controller).
 
 Sensing (`sensing`):
 
@@ -80,8 +85,10 @@ from can_bridge.cia402 import CW_DISABLE_VOLTAGE, CW_SHUTDOWN, MODE_CST, State, 
 from can_bridge.cia402_master import DriveError
 from can_bridge.estimator import Unwrapper, make_estimator
 from can_bridge.node import CanNode
+from can_bridge.ports import thread_scheduling
 from can_bridge.record import RunRecord
-from can_bridge.settings import EstimatorName, Sensing, SetpointTiming, Timing
+from can_bridge.settings import (EstimatorName, RxPath, Scheduling, Sensing, SetpointTiming,
+                                 SyncSource, Timing)
 from can_bridge.sync_loop import Abort, run_loop
 from plants.errors import UserError
 
@@ -112,18 +119,28 @@ class ControllerNode(CanNode):
                  measure_timeout: float = 0.1, sdo_timeout: float = 0.5,
                  max_bad_readings: int = 0, max_missed: int = 20, spin: float = 2e-4,
                  heartbeat_ms: int = 10, heartbeat_timeout_ms: int = 100,
-                 torque_tolerance: int = 1,
+                 torque_tolerance: int = 1, enable_timeout: float = 1.0,
+                 rpdo_timeout: int = 10, sync: str | SyncSource = SyncSource.AUTO,
+                 sync_trim: float = 0.0, rx: str | RxPath = RxPath.INLINE,
+                 rcvbuf: int = 1 << 20, sched: str | Scheduling = Scheduling.DEFAULT,
                  on_frame: Optional[FrameHook] = None) -> None:
         self.timing = _enum(Timing, timing, "timing")
         self.sensing = _enum(Sensing, sensing, "sensing")
+        self.sync = _enum(SyncSource, sync, "sync")
+        self.rx = _enum(RxPath, rx, "rx")
+        self.sched = _enum(Scheduling, sched, "sched")
         for name, v in (("period", period), ("measure_timeout", measure_timeout),
-                        ("sdo_timeout", sdo_timeout)):
+                        ("sdo_timeout", sdo_timeout), ("enable_timeout", enable_timeout)):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
                 raise UserError(f"{name} {v!r}: expected a positive finite number of seconds")
         for name, v, lo in (("heartbeat_ms", heartbeat_ms, 1), ("heartbeat_timeout_ms", heartbeat_timeout_ms, 1),
-                            ("torque_tolerance", torque_tolerance, 0)):
+                            ("torque_tolerance", torque_tolerance, 0), ("rpdo_timeout", rpdo_timeout, 1),
+                            ("max_missed", max_missed, 1), ("rcvbuf", rcvbuf, 1)):
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise UserError(f"{name} {v!r}: expected an integer >= {lo}")
+        for name, v in (("spin", spin), ("sync_trim", sync_trim)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and 0 <= v < period):
+                raise UserError(f"{name} {v!r}: expected seconds >= 0 and less than the period {period!r}")
         if heartbeat_timeout_ms <= heartbeat_ms or heartbeat_timeout_ms > 0xFFFF:
             raise UserError(f"heartbeat_timeout_ms {heartbeat_timeout_ms!r}: expected more than "
                             f"heartbeat_ms = {heartbeat_ms} and at most 65535")
@@ -144,6 +161,11 @@ class ControllerNode(CanNode):
         self.heartbeat_ms = heartbeat_ms
         self.heartbeat_timeout_ms = heartbeat_timeout_ms
         self.torque_tolerance = torque_tolerance
+        self.enable_timeout = float(enable_timeout)
+        self.rpdo_timeout = rpdo_timeout     # the drives': how long one may hold a setpoint
+        self.sync_trim = float(sync_trim)
+        self.rcvbuf = rcvbuf
+        self._ksync = None          # can_bridge.kernel_sync.KernelSync, opened on first use
         self._heartbeat = None      # the master heartbeat's cyclic send task
         self.has_bench = False
         self.connected = False
@@ -154,8 +176,12 @@ class ControllerNode(CanNode):
         hot = codec.ENCODER_IDS + codec.DRIVE_TPDO_IDS + codec.TRUTH_IDS
         svc = (tuple(codec.SDO_TX_BASE + n for n in codec.SDO_NODES) + codec.EMCY_IDS
                + codec.HEARTBEAT_IDS + (codec.MASTER_HEARTBEAT_ID,))   # own heartbeat: to log it
-        super().__init__(bus, hot, svc, on_frame, rcvbuf=1 << 20,
+        super().__init__(bus, hot, svc, on_frame, rcvbuf=rcvbuf,
                          own_ids=(codec.MASTER_HEARTBEAT_ID,))
+        if self.sync == SyncSource.KERNEL and not self._kernel_capable():
+            self.close()
+            raise UserError(f"sync = kernel: {self.spec.text} has no kernel broadcast manager "
+                            "(SocketCAN with can-bcm only); use sync = auto or loop")
 
     # ------------------------------------------------------------------ service path
     def _setup_canopen(self) -> None:
@@ -369,7 +395,7 @@ class ControllerNode(CanNode):
     def drive_states(self) -> list[State]:
         return [state_from_statusword(self.sdo_read(n, od.STATUSWORD)) for n in codec.DRIVE_NODES]
 
-    def enable(self, timeout: float = 1.0, timing: Optional[Timing] = None) -> None:
+    def enable(self, timeout: Optional[float] = None, timing: Optional[Timing] = None) -> None:
         """CiA 402 start-up of every drive (cia402_master.enable), after checking that no
         node rebooted since connect() and that every drive is still in mode 10."""
         if not self.connected:
@@ -381,7 +407,8 @@ class ControllerNode(CanNode):
         for n in codec.DRIVE_NODES:
             cia402_master.check_mode(self.sdo_read, n, ": connect() again")
         self._configure_watchdogs(timing or self.timing)
-        cia402_master.enable(self.sdo_read, self.sdo_write, codec.DRIVE_NODES, timeout)
+        cia402_master.enable(self.sdo_read, self.sdo_write, codec.DRIVE_NODES,
+                             self.enable_timeout if timeout is None else timeout)
         self.enabled = True
 
     def disable(self, safe: bool = False, verify: bool = True) -> list[str]:
@@ -426,13 +453,22 @@ class ControllerNode(CanNode):
 
         self.port.drain()
         emcy0 = len(self.emcy)
+        sync = self._kernel_sync() if timing == Timing.REALTIME else None
+        rx = None
+        restore = thread_scheduling(self.sched)   # the loop's thread, for this run
         gc_was_on = gc.isenabled()
         gc.disable()   # a collection pauses for ms: not inside the 1 kHz loop
         self._base = (self.port.tx, self.port.rx)   # the record's totals count this run only
         try:
             if enable:
                 self.enable(timing=timing)
-            run_loop(self, policy, n_steps, timing, rec, est, unwrap, cnt)
+            if sync is not None:
+                if self.rx == RxPath.THREAD:
+                    from can_bridge.rx_thread import RxThread
+                    rx = RxThread(self.port)
+                sync.start(n_steps, rec, cnt, self.port.send_many, self.on_frame,
+                           rx.recv if rx is not None else self.port.recv)
+            run_loop(self, policy, n_steps, timing, rec, est, unwrap, cnt, sync=sync)
         except Abort as exc:
             rec.errors.extend(self.disable(safe=True))   # first the drives, then the story
             why = str(exc) + (self.last_emcy(exc.node) if exc.node is not None else "")
@@ -441,19 +477,43 @@ class ControllerNode(CanNode):
         except BaseException as exc:    # Ctrl-C, bus errors, bugs: safe state, then raise
             rec.aborted, rec.abort_reason, rec.exception = True, f"{type(exc).__name__}: {exc}", exc
             rec.errors.extend(self.disable(safe=True))
-            self._finish(rec, cnt, emcy0)
+            if sync is not None:
+                rec.errors.extend(sync.stop())
+            self._finish(rec, cnt, emcy0, sync)
             raise
         else:
             rec.errors.extend(self.disable(safe=False))
         finally:
+            if sync is not None:    # the drives are safe: now the kernel's SYNC stops
+                rec.errors.extend(sync.stop())
+                rec.t0, rec.sync = rec.t_sync[0], "kernel"
+            if rx is not None:
+                rx.stop()
+            restore()
             if gc_was_on:
                 gc.enable()
-        self._finish(rec, cnt, emcy0)
+        self._finish(rec, cnt, emcy0, sync)
         return rec
 
-    def _finish(self, rec: RunRecord, cnt: dict, emcy0: int) -> None:
+    def _kernel_capable(self) -> bool:
+        from can_bridge.kernel_sync import bcm_available
+        from can_bridge.ports import SocketcanPort
+        return isinstance(self.port, SocketcanPort) and bcm_available()
+
+    def _kernel_sync(self):
+        """The kernel's SYNC for a real-time run, or None: the loop sends SYNC itself."""
+        if self.sync == SyncSource.LOOP or not self._kernel_capable():
+            return None
+        if self._ksync is None:
+            from can_bridge.kernel_sync import KernelSync
+            self._ksync = KernelSync(self.spec, self.period, self.sync_trim, self.rcvbuf,
+                                     self.measure_timeout)
+        return self._ksync
+
+    def _finish(self, rec: RunRecord, cnt: dict, emcy0: int, sync=None) -> None:
+        kernel = sync.sent if sync is not None else 0   # SYNCs the kernel sent for us
         rec.frames_tx = {"sync": cnt["tx_sync"], "rpdo": cnt["tx_rpdo"],
-                         "total": self.port.tx - self._base[0]}
+                         "total": self.port.tx - self._base[0] + kernel}
         rec.frames_rx = {k[3:] if k.startswith("rx_") else k: v for k, v in cnt.items()
                          if not k.startswith("tx_")}
         rec.frames_rx["total"] = self.port.rx - self._base[1]
@@ -483,4 +543,6 @@ class ControllerNode(CanNode):
                 pass
         if self._heartbeat is not None:
             self._heartbeat.stop()
+        if self._ksync is not None:
+            self._ksync.close()
         self._close_buses()

@@ -78,6 +78,15 @@ class Port:
             n += 1
         return n
 
+    def recv_stamped(self, timeout: Optional[float]):
+        """(id, data, receive time) or None, without the frame hook: for a caller that
+        logs what it keeps. The time is the kernel's (s since the epoch) on SocketCAN; an
+        odd frame comes as (ERROR_FRAME, its can.Message, time)."""
+        r = self._recv(timeout)
+        if r is not None:
+            self.rx += 1
+        return r
+
     def _send(self, arb_id: int, data: bytes) -> None:
         self.bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False))
 
@@ -315,9 +324,11 @@ def set_scheduling(policy: str) -> None:
     not preempt the running one, so a burst sent with one sendmmsg is received with one
     recvmmsg instead of a context switch per frame. It pays on a single CPU (the UML
     guest: ~400 -> ~280 us per lockstep step) and costs wake-up latency on a loaded
-    multi-core host; real-time deployments would rather use SCHED_FIFO and isolated CPUs
-    (not done here: the real-time SYNC loop spins, which would starve a FIFO plant on
-    the same CPU)."""
+    multi-core host. "fifo" selects SCHED_FIFO at priority FIFO_PRIORITY (root, or
+    CAP_SYS_NICE): equal-priority tasks do not preempt each other either, and nothing of
+    normal priority delays them; for the kernel's SYNC (its loop blocks, it never spins:
+    the loop's own SYNC producer spins `spin` s per period, which a FIFO plant on the same
+    CPU waits out)."""
     try:
         policy = Scheduling(policy)
     except ValueError:
@@ -325,7 +336,26 @@ def set_scheduling(policy: str) -> None:
                         + ", ".join(s.value for s in Scheduling)) from None
     if policy == Scheduling.DEFAULT:
         return
+    fifo = policy == Scheduling.FIFO
     try:
-        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+        os.sched_setscheduler(0, os.SCHED_FIFO if fifo else os.SCHED_BATCH,
+                              os.sched_param(FIFO_PRIORITY if fifo else 0))
     except (AttributeError, OSError) as exc:
-        raise UserError(f"cannot select SCHED_BATCH: {exc}") from None
+        raise UserError(f"cannot select SCHED_{policy.value.upper()}: {exc}") from None
+
+
+FIFO_PRIORITY = 10   # above every normal task, below the kernel's threaded interrupts (50)
+
+
+def thread_scheduling(policy: str):
+    """`set_scheduling` for the calling thread alone (Linux schedules threads: the process's
+    other threads keep theirs); returns the function that restores the thread's policy."""
+    old = os.sched_getscheduler(0), os.sched_getparam(0)
+    set_scheduling(policy)
+
+    def restore() -> None:
+        try:
+            os.sched_setscheduler(0, *old)
+        except OSError:
+            pass
+    return restore

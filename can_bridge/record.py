@@ -73,6 +73,7 @@ class RunRecord:
     exception: Optional[BaseException] = None
     steps_done: int = 0        # setpoints computed and sent (late ones included)
     t0: float = math.nan       # scheduled time of SYNC 0 (realtime; lockstep: when it left)
+    sync: str = "loop"         # who sent SYNC: the loop, or the kernel (realtime on SocketCAN)
 
     @classmethod
     def allocate(cls, n: int, period: float, timing: str, sensing: str, estimator: str):

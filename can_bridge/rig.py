@@ -163,27 +163,32 @@ class RigSpec:
     period: float = 1e-3
     x0: tuple = X0
     truth: bool = False            # collect ground truth beside every run
-    rpdo_timeout: int = 10         # of the stand-in drives (benchmarks raise it)
+    rpdo_timeout: Optional[int] = None   # of the stand-in drives; None: [wire] rpdo_timeout
+                                         # (benchmarks raise it)
     null_plant: bool = False       # stand-in without physics (benchmarks of the wire)
-    sched: Scheduling = Scheduling.DEFAULT
+    sched: Optional[Scheduling] = None   # None: [wire] sched
     controller: dict = field(default_factory=dict)   # extra ControllerNode options
     plant_options: dict = field(default_factory=dict)   # extra PlantProcess fields (benches)
     bench: Optional[bool] = None   # use the bench node: None = if it answers and we started
                                    # the plant, True = require it, False = never (the robot)
-    connect_timeout: Optional[float] = None   # s; None: 30 for a plant we start, else 5
+    connect_timeout: Optional[float] = None   # s; None: [wire] connect_timeout
     faults: tuple = ()             # can_bridge.faults.FaultSpec; none: no fault layer at all
     first_trial: int = 0           # index of the first trial run on this rig (resume)
 
     def plant_process(self, bus: str, truth_stream: bool,
                       fault_log: Optional[str] = None) -> PlantProcess:
         plant_side = any(f.layer != "host" for f in self.faults)
+        w = self.wire
+        watchdogs = {"rpdo_timeout": w.rpdo_timeout if self.rpdo_timeout is None else self.rpdo_timeout,
+                     "sync_loss_cycles": w.sync_loss_cycles, "sync_timeout": w.sync_timeout}
         return PlantProcess(bus=bus, period=self.period, plant=self.plant,
-                            setpoint_timing=self.wire.setpoint_timing,
+                            setpoint_timing=w.setpoint_timing,
                             x0=tuple(self.x0), truth_stream=truth_stream,
-                            rpdo_timeout=self.rpdo_timeout, null_plant=self.null_plant,
-                            sched=self.sched,
+                            null_plant=self.null_plant,
+                            sched=w.sched if self.sched is None else self.sched,
                             faults=tuple(f.as_dict() for f in self.faults) if plant_side else (),
-                            first_trial=self.first_trial, fault_log=fault_log, **self.plant_options)
+                            first_trial=self.first_trial, fault_log=fault_log,
+                            **{**watchdogs, **self.plant_options})
 
 
 @dataclass
@@ -244,11 +249,15 @@ def open_rig(spec: RigSpec, on_frame: Optional[FrameHook] = None) -> Rig:
                        estimator=w.estimator, bandwidth=w.bandwidth,
                        measure_timeout=w.measure_timeout, heartbeat_ms=w.heartbeat_ms,
                        heartbeat_timeout_ms=w.heartbeat_timeout_ms,
-                       torque_tolerance=w.torque_tolerance, on_frame=on_frame)
+                       torque_tolerance=w.torque_tolerance, sdo_timeout=w.sdo_timeout,
+                       enable_timeout=w.enable_timeout, max_missed=w.max_missed, spin=w.spin,
+                       rpdo_timeout=w.rpdo_timeout, sync=w.sync, sync_trim=w.sync_trim,
+                       rx=w.rx, rcvbuf=w.rcvbuf, sched=w.sched if spec.sched is None else spec.sched,
+                       on_frame=on_frame)
         rig.ctl = ControllerNode(bus, **{**options, **spec.controller})
         try:
             bench = spec.bench if spec.bench is not None else (None if w.start_plant else False)
-            timeout = spec.connect_timeout or (30.0 if rig.proc else 5.0)
+            timeout = spec.connect_timeout or w.connect_timeout or (30.0 if rig.proc else 5.0)
             rig.ctl.connect(timeout=timeout, bench=bench)
         except UserError:
             if rig.proc is not None and rig.proc.poll() is not None:

@@ -39,6 +39,21 @@ class Scheduling(StrEnum):
     """Process scheduling policy (can_bridge.ports.set_scheduling)."""
     DEFAULT = "default"
     BATCH = "batch"
+    FIFO = "fifo"
+
+
+class SyncSource(StrEnum):
+    """Who produces SYNC in real time: the kernel's broadcast manager where the bus has one
+    (auto: SocketCAN) or must (kernel), or the controller's own loop (any interface)."""
+    AUTO = "auto"
+    KERNEL = "kernel"
+    LOOP = "loop"
+
+
+class RxPath(StrEnum):
+    """The controller's hot receive with the kernel's SYNC: in the loop, or a thread of its own."""
+    INLINE = "inline"
+    THREAD = "thread"
 
 
 # ---- the [wire] and [plant] sections: what a rig is made of -------------------------------
@@ -60,6 +75,22 @@ class WireSettings(Settings):
     heartbeat_timeout_ms: int = number(100, positive=True, integer=True)  # the drives consume it
     torque_tolerance: int = number(1, nonneg=True, integer=True)  # per mille, torque actual check
     max_missed_fraction: float = number(0.01, lo=0.0, hi=1.0)  # real time: share of N a trial may miss
+    # real time: the SYNC producer and the controller's receive path
+    sync: SyncSource = choice(SyncSource.AUTO)
+    sync_trim: float = number(0.0, nonneg=True)    # s off the kernel's SYNC interval (its timer re-arms late)
+    rx: RxPath = choice(RxPath.INLINE)
+    sched: Scheduling = choice(Scheduling.DEFAULT)  # the loop's thread during a run, the stand-in's process
+    rcvbuf: int = number(1 << 20, positive=True, integer=True)   # bytes: the controller's hot sockets
+    spin: float = number(2e-4, nonneg=True)        # s the loop's own SYNC producer spins before a SYNC
+    max_missed: int = number(20, positive=True, integer=True)    # consecutive misses that abort a run
+    # the controller's other timeouts
+    sdo_timeout: float = number(0.5, positive=True)        # s for one SDO answer
+    connect_timeout: float = number(0.0, nonneg=True)      # s for the nodes; 0: 30 for a plant we start, else 5
+    enable_timeout: float = number(1.0, positive=True)     # s per CiA 402 transition (statusword polled)
+    # the drives' watchdogs (the stand-in's; on the robot, what its drives are set to)
+    rpdo_timeout: int = number(10, positive=True, integer=True)      # SYNCs without a setpoint -> Fault
+    sync_loss_cycles: int = number(8, positive=True, integer=True)   # cycles 0x1006 without SYNC -> Fault
+    sync_timeout: float = number(1.0, positive=True)       # s without SYNC -> Fault when 0x1006 = 0 (lockstep)
 
     def check(self) -> None:
         if not self.heartbeat_ms < self.heartbeat_timeout_ms <= 0xFFFF:

@@ -1,6 +1,7 @@
 """The controller's SYNC loop: one trial of n steps on the hot path (see controller_node).
 
-For j = 0..n: send SYNC j (lockstep: in one burst after step j-1's setpoints), collect the
+For j = 0..n: send SYNC j (lockstep: in one burst after step j-1's setpoints; real time on
+SocketCAN: the kernel sends it and the step waits for it, see kernel_sync), collect the
 answer (encoder frames carrying the SYNC counter, bench truth, the drives' TPDOs, which
 close the burst), judge it, estimate x_j, call the policy, clamp, encode and send (or
 queue for the next burst). A fault raises `Abort`; the caller makes the drives safe. Besides the answer itself, every
@@ -62,10 +63,15 @@ class Answer:
         return out + [f"encoder {k + 1}" for k in range(3) if not self.encoders >> k & 1]
 
 
-def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, cnt: dict) -> None:
-    """The loop (see the module docstring); `node` is the ControllerNode (settings, port)."""
+def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, cnt: dict,
+             sync=None) -> None:
+    """The loop (see the module docstring); `node` is the ControllerNode (settings, port).
+    `sync`: real time with SYNC from the kernel (can_bridge.kernel_sync.KernelSync, started):
+    each step waits for its SYNC on the wire, setpoints go through it."""
     port = node.port
     send, recv, send_many = port.send, port.recv, port.send_many
+    if sync is not None:
+        recv, send_many = sync.recv, sync.send_many
     now = time.perf_counter
     T = node.period
     realtime = timing == Timing.REALTIME
@@ -97,12 +103,14 @@ def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, 
     tol = node.torque_tolerance
     latched = [0, 0, 0]         # per mille the drives hold: the last setpoints sent
     latched_now = latched_before = (0, 0, 0)   # ... when SYNC j and SYNC j-1 left
-    recent = deque([(0, 0, 0)], maxlen=RECENT)  # ... at the last RECENT SYNCs
+    recent = deque([(0, 0, 0)], maxlen=getattr(node, "rpdo_timeout", RECENT))  # ... since the RPDO watchdog
     t0 = now() + (2 * T if realtime else 0.0)
     rec.t0 = t0
     for j in range(n + 1):
         c = j % codec.SYNC_COUNTER_MAX + 1
-        if realtime:
+        if sync is not None:    # the kernel sent SYNC j: when it was on the wire
+            t_sync = sync.wait(j)
+        elif realtime:
             target = t0 + j * T
             t_sync = now()
             r = target - t_sync - spin
@@ -118,9 +126,9 @@ def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, 
             send_many(outbox)
             cnt["tx_rpdo"] += len(outbox) - 1
             outbox = []
-        else:
+        elif sync is None:
             send(codec.SYNC_ID, bytes((c,)))
-        latched_before, latched_now = latched_now, tuple(latched)
+        latched_before, latched_now = latched_now, tuple(latched if sync is None else sync.latched)
         recent.append(latched_now)
         cnt["tx_sync"] += 1
         rec.t_sync[j] = t_sync
@@ -133,6 +141,8 @@ def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, 
         # ---- collect the answer to SYNC j, by this step's own deadline: frames it does not
         # need (stale readings, strangers) never extend it
         deadline = t0 + (j + 1) * T if realtime else t_sync + step_timeout
+        if sync is not None:
+            deadline = sync.deadline
         span = T if realtime else step_timeout
         left = deadline - t_sync
         a = Answer()

@@ -109,5 +109,26 @@ def test_port_counts_and_frame_hook(virtual_bus):
 
 def test_scheduling_policy_names():
     set_scheduling("default")
-    with pytest.raises(UserError, match="expected one of"):
-        set_scheduling("fifo")
+    with pytest.raises(UserError, match="scheduling policy 'rr': expected one of default, batch, fifo"):
+        set_scheduling("rr")
+
+
+def test_thread_scheduling_is_the_calling_threads_and_is_restored():
+    import os
+    import threading
+
+    from can_bridge.ports import thread_scheduling
+
+    seen = {}
+
+    def worker():
+        restore = thread_scheduling("batch")
+        seen["during"] = os.sched_getscheduler(0)
+        seen["main"] = os.sched_getscheduler(threading.main_thread().native_id)
+        restore()
+        seen["after"] = os.sched_getscheduler(0)
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join()
+    assert seen == {"during": os.SCHED_BATCH, "main": os.SCHED_OTHER, "after": os.SCHED_OTHER}
