@@ -110,9 +110,11 @@ class KernelSync:
         reads SYNC's timestamp, which is there by then."""
         c = j % codec.SYNC_COUNTER_MAX + 1
         hot, held = self._hot, self._held
-        wait = self.interval if self.interval >= self.period else self.period / 2   # the loop's
-        r = self._scan(j, c)                                 # receive timeout: no setsockopt
-        while r is None:
+        # the loop's first receive timeout (run_loop halves T until it fits the interval):
+        # the same SO_RCVTIMEO, no setsockopt between the two
+        wait = self.interval if self.interval >= self.period else self.period / 2
+        r = None
+        while r is None:        # answer first: SYNC j is on the socket by then, echoes before it
             f = hot(wait)
             if f is not None:
                 held.append(f)

@@ -85,8 +85,10 @@ def _plant(bus: str, **kw):
     return start_plant_process(PlantProcess(bus=bus, **kw))
 
 
-def _controller_child(bus: str, timing: str, stall_at: int | None = None) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "harness.safety_bench", "child", "--bus", bus, "--timing", timing]
+def _controller_child(bus: str, timing: str, stall_at: int | None = None,
+                      sync: str = "auto") -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "harness.safety_bench", "child", "--bus", bus, "--timing", timing,
+           "--sync", sync]
     if stall_at is not None:
         cmd += ["--stall-at", str(stall_at)]
     return subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
@@ -112,9 +114,14 @@ def one_try(scenario: str, bus: str, timing: str) -> float | None:
     try:
         if scenario in ("controller-killed", "controller-stopped", "sync-lost"):
             # the drives tolerate the guest's own hiccups of setpoints (the watchdog measured
-            # here is the SYNC / heartbeat one)
-            procs.append(_plant(bus, sync_timeout=1.0, rpdo_timeout=1000))
-            ctl = _controller_child(bus, timing, stall_at=300 if scenario == "sync-lost" else None)
+            # here is the SYNC / heartbeat one), except for a stopped controller: the kernel's
+            # SYNC (real time on SocketCAN) goes on without it, so the RPDO watchdog (10
+            # cycles) is the one that faults the drives
+            stopped = scenario == "controller-stopped"
+            procs.append(_plant(bus, sync_timeout=1.0, rpdo_timeout=10 if stopped else 1000))
+            # SYNC lost while the controller lives: its own loop stops sending it
+            ctl = _controller_child(bus, timing, stall_at=300 if scenario == "sync-lost" else None,
+                                    sync="loop" if scenario == "sync-lost" else "auto")
             procs.append(ctl)
             try:
                 obs.wait_count(codec.SYNC_ID, 300)
@@ -196,7 +203,8 @@ def child(args) -> int:
     from can_bridge.rig import RigSpec, open_rig
     from can_bridge.settings import WireSettings
     from plants.params import X0
-    rig = open_rig(RigSpec(wire=WireSettings(bus=args.bus, timing=args.timing, start_plant=False),
+    rig = open_rig(RigSpec(wire=WireSettings(bus=args.bus, timing=args.timing, start_plant=False,
+                                             sync=args.sync),
                            x0=X0, controller={"max_missed": 1000}, bench=True,
                            connect_timeout=60.0))
     rig.ctl.reset_plant(X0)
@@ -219,6 +227,7 @@ def main(argv=None) -> int:
     c.add_argument("--bus", required=True)
     c.add_argument("--timing", default="realtime")
     c.add_argument("--stall-at", type=int, default=None)
+    c.add_argument("--sync", default="auto")
     p.add_argument("--bus", default="socketcan:vcan0")
     p.add_argument("--tries", type=int, default=10)
     p.add_argument("--scenarios", default=",".join(SCENARIOS))
