@@ -79,14 +79,15 @@ def _rig(bus: str, period: float = 1e-3, null: bool = False, wire: Optional[dict
          strict: bool = False, **controller):
     """A plant (thread on virtual, process otherwise) and a connected controller. Timing is
     measured here, not the watchdogs: a host hiccup of > 10 periods would otherwise fault
-    the drives (RPDO timeout) and end the measurement, hence the huge RPDO timeout (unless
-    `strict`: the [wire] defaults)."""
+    the drives (RPDO timeout, SYNC loss) and end the measurement, hence the huge watchdog
+    times (unless `strict`: the [wire] defaults)."""
     from can_bridge.rig import open_rig, rig_for
     from plants.params import X0
 
     relax = {} if strict else {"rpdo_timeout": 100000}
-    rig = open_rig(rig_for(bus, wire={"bandwidth": 50.0, **(wire or {})}, period=period, x0=X0,
-                           null_plant=null, controller=controller, **relax))
+    patient = {} if strict else {"sync_loss_cycles": 100000}
+    rig = open_rig(rig_for(bus, wire={"bandwidth": 50.0, **patient, **(wire or {})}, period=period,
+                           x0=X0, null_plant=null, controller=controller, **relax))
     try:
         rig.ctl.reset_plant(X0)
     except BaseException:
@@ -133,14 +134,14 @@ def bench_wire(bus: str, n: int = 3000) -> dict:
 
 
 def bench_realtime(bus: str, seconds: float = 10.0, period: float = 1e-3, *, sync: str = "auto",
-                   rx: str = "inline", trim: float = 0.0, strict: bool = False,
-                   probe: bool = True) -> dict:
+                   rx: str = "inline", trim: float = 0.0, spin: float = 2e-4,
+                   strict: bool = False, probe: bool = True) -> dict:
     from can_bridge.bus import parse_spec
     from controller.pd import PDStep
     from plants.params import X0
 
     spec = parse_spec(bus)
-    wire = {"sync": sync, "rx": rx, "sync_trim": trim}
+    wire = {"sync": sync, "rx": rx, "sync_trim": trim, "spin": spin}
     s = _rig(bus, period=period, wire=wire, strict=strict, timing=Timing.REALTIME,
              **({} if strict else {"max_missed": 100000}))
     witness = probe_proc = None
@@ -156,7 +157,8 @@ def bench_realtime(bus: str, seconds: float = 10.0, period: float = 1e-3, *, syn
         s.close()
     kernel = rec.sync == "kernel"
     out = {"bus": bus, "period_s": period, "steps": n, "sync": rec.sync,
-           "rx": rx, "trim_us": trim * 1e6, "strict": strict, "aborted": rec.aborted,
+           "rx": rx, "trim_us": trim * 1e6, "spin_us": spin * 1e6, "strict": strict,
+           "aborted": rec.aborted,
            "abort_reason": rec.abort_reason, "deadline_misses": int(rec.miss.sum()),
            "miss_pct": round(float(rec.miss.mean()) * 100, 3),
            "miss_reasons": rec.summary()["miss_reasons"],
@@ -302,6 +304,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     p.add_argument("--rx", choices=choices(RxPath), default=RxPath.INLINE.value,
                    help="real time, kernel SYNC: the controller's receive inline or on a thread")
     p.add_argument("--trim", type=float, default=0.0, metavar="S", help="[wire] sync_trim")
+    p.add_argument("--spin", type=float, default=2e-4, metavar="S", help="[wire] spin")
     p.add_argument("--strict", action="store_true", help="real time: the default watchdogs")
     p.add_argument("--no-probe", action="store_true", help="real time: no pause probe beside it")
     p.add_argument("--sched", choices=choices(Scheduling), default=Scheduling.DEFAULT.value,
@@ -317,7 +320,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         results["wire"] = bench_wire(args.bus, args.steps)
     if args.what in ("realtime", "all"):
         results["realtime"] = bench_realtime(args.bus, args.seconds, sync=args.sync, rx=args.rx,
-                                             trim=args.trim, strict=args.strict,
+                                             trim=args.trim, spin=args.spin, strict=args.strict,
                                              probe=not args.no_probe)
     if args.what in ("estimator", "all") and args.bus == "virtual":
         results["estimator"] = bench_estimator()

@@ -68,9 +68,10 @@ class KernelSync:
     Per run: `start`, then `wait(j)` at every step, setpoints through `send_many`, `stop`."""
 
     def __init__(self, spec: canbus.BusSpec, period: float, trim: float, rcvbuf: int,
-                 timeout: float) -> None:
+                 timeout: float, spin: float = 0.0) -> None:
         self.period, self.interval = period, period - trim
         self.timeout = timeout      # s: SYNC j must follow SYNC j-1 within this
+        self.spin = spin            # s: poll for SYNC from this long before it is due
         self._bus = canbus.open_bus(spec, (codec.SYNC_ID,) + codec.DRIVE_RPDO_IDS, rcvbuf=rcvbuf)
         self.port = make_port(self._bus)
         self._frames = [can.Message(arbitration_id=codec.SYNC_ID, data=codec.encode_sync(c),
@@ -95,6 +96,7 @@ class KernelSync:
         self.sent = 0
         self._offset = epoch_offset()
         self._last = time.time()
+        self._t = math.nan          # SYNC j-1 on the loop's clock
         self._task = self._bus.send_periodic(self._frames, self.interval,
                                              duration=(n + 1.5) * self.interval, store_task=False)
 
@@ -113,7 +115,7 @@ class KernelSync:
         # the loop's first receive timeout (run_loop halves T until it fits the interval):
         # the same SO_RCVTIMEO, no setsockopt between the two
         wait = self.interval if self.interval >= self.period else self.period / 2
-        r = None
+        r = self._poll(j, c) if self.spin > 0 and j > 0 else None
         while r is None:        # answer first: SYNC j is on the socket by then, echoes before it
             f = hot(wait)
             if f is not None:
@@ -132,9 +134,23 @@ class KernelSync:
         if hook is not None:
             hook(can.Message(timestamp=ts, arbitration_id=codec.SYNC_ID, data=data,
                              is_extended_id=False, is_rx=False), "tx")
-        t = ts - self._offset
+        t = self._t = ts - self._offset
         self.deadline = t + self.interval
         return t
+
+    def _poll(self, j: int, c: int):
+        """Busy-poll for SYNC j from `spin` before it is due until `spin` after: a CPU woken
+        from idle by the timer starts late (~0.1 ms in the UML guest), one that polls does not."""
+        now = time.perf_counter
+        due = self._t + self.interval
+        left = due - self.spin - now()
+        if left > 0:
+            time.sleep(left)
+        end = due + self.spin
+        while True:
+            r = self._scan(j, c)
+            if r is not None or now() > end:
+                return r
 
     def _scan(self, j: int, c: int):
         """What the wire socket holds, up to SYNC j: (data, time) of SYNC j, or None."""

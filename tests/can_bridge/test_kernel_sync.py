@@ -154,3 +154,33 @@ def test_the_answer_read_while_waiting_reaches_the_loop_in_order(wire):
     ks.wait(0)
     assert [ks.recv(0.1) for _ in range(3)] == frames and ks.recv(0.01) is None
 
+
+
+@pytest.mark.parametrize("late", [0.3, 3.0])   # in periods: within the poll window, or after it
+def test_polling_for_sync_finds_it_early_or_late(virtual_bus, late):
+    import threading
+
+    channel = virtual_bus.split(":", 1)[1]
+    kernel = can.Bus(interface="virtual", channel=channel)
+    answers = open_bus(virtual_bus, codec.ENCODER_IDS)
+    ks = KernelSync(parse_spec(virtual_bus), T, 0.0, 1 << 16, timeout=1.0, spin=0.5 * T)
+    rec = RunRecord.allocate(10, T, "realtime", "encoders", "alpha-beta")
+
+    def sync(j):
+        kernel.send(can.Message(arbitration_id=codec.SYNC_ID, data=codec.encode_sync(codec.sync_counter(j)),
+                                is_extended_id=False))
+
+    try:
+        ks.start(10, rec, {"rx_bad_id": 0, "rx_error_frames": 0}, lambda f: None, None,
+                 make_port(answers).recv)
+        sync(0)
+        t0 = ks.wait(0)
+        timer = threading.Timer((1 + late) * T, sync, (1,))
+        timer.start()
+        t1 = ks.wait(1)
+        timer.join()
+        assert t1 - t0 > (1 + late) * T * 0.9   # SYNC 1 itself, whenever it came
+    finally:
+        ks.close()
+        kernel.shutdown()
+        answers.shutdown()
