@@ -507,7 +507,7 @@ class ControllerNode(CanNode):
         if self._ksync is None:
             from can_bridge.kernel_sync import KernelSync
             self._ksync = KernelSync(self.spec, self.period, self.sync_trim, self.rcvbuf,
-                                     self.measure_timeout, self.spin)
+                                     self.measure_timeout, poll=self.spin > 0)
         return self._ksync
 
     def _finish(self, rec: RunRecord, cnt: dict, emcy0: int, sync=None) -> None:

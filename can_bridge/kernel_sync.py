@@ -68,10 +68,10 @@ class KernelSync:
     Per run: `start`, then `wait(j)` at every step, setpoints through `send_many`, `stop`."""
 
     def __init__(self, spec: canbus.BusSpec, period: float, trim: float, rcvbuf: int,
-                 timeout: float, spin: float = 0.0) -> None:
+                 timeout: float, poll: bool = False) -> None:
         self.period, self.interval = period, period - trim
         self.timeout = timeout      # s: SYNC j must follow SYNC j-1 within this
-        self.spin = spin            # s: poll for SYNC from this long before it is due
+        self.poll = poll            # busy-poll for SYNC instead of sleeping until the answer
         self._bus = canbus.open_bus(spec, (codec.SYNC_ID,) + codec.DRIVE_RPDO_IDS, rcvbuf=rcvbuf)
         self.port = make_port(self._bus)
         self._frames = [can.Message(arbitration_id=codec.SYNC_ID, data=codec.encode_sync(c),
@@ -97,6 +97,11 @@ class KernelSync:
         self._offset = epoch_offset()
         self._last = time.time()
         self._t = math.nan          # SYNC j-1 on the loop's clock
+        # the loop's first receive timeout (run_loop halves T until it fits the interval):
+        # the same SO_RCVTIMEO for both, no setsockopt between them
+        self._wait = self.period
+        while self._wait > self.interval and self._wait > self.period / 64:
+            self._wait *= 0.5
         self._task = self._bus.send_periodic(self._frames, self.interval,
                                              duration=(n + 1.5) * self.interval, store_task=False)
 
@@ -111,11 +116,8 @@ class KernelSync:
         not wake for SYNC: it waits for the answer (which follows SYNC on the wire), then
         reads SYNC's timestamp, which is there by then."""
         c = j % codec.SYNC_COUNTER_MAX + 1
-        hot, held = self._hot, self._held
-        # the loop's first receive timeout (run_loop halves T until it fits the interval):
-        # the same SO_RCVTIMEO, no setsockopt between the two
-        wait = self.interval if self.interval >= self.period else self.period / 2
-        r = self._poll(j, c) if self.spin > 0 and j > 0 else None
+        hot, held, wait = self._hot, self._held, self._wait
+        r = self._poll(j, c) if self.poll and j > 0 else None
         while r is None:        # answer first: SYNC j is on the socket by then, echoes before it
             f = hot(wait)
             if f is not None:
@@ -139,14 +141,11 @@ class KernelSync:
         return t
 
     def _poll(self, j: int, c: int):
-        """Busy-poll for SYNC j from `spin` before it is due until `spin` after: a CPU woken
-        from idle by the timer starts late (~0.1 ms in the UML guest), one that polls does not."""
+        """Busy-poll for SYNC j until one interval after it was due: a CPU that idles until
+        the kernel's timer wakes it starts late (0.1-1 ms in the UML guest), one that polls
+        does not. Each poll is a syscall, where the plant's wake-up preempts the loop."""
         now = time.perf_counter
-        due = self._t + self.interval
-        left = due - self.spin - now()
-        if left > 0:
-            time.sleep(left)
-        end = due + self.spin
+        end = self._t + 2 * self.interval
         while True:
             r = self._scan(j, c)
             if r is not None or now() > end:

@@ -156,3 +156,35 @@ def test_receiver_thread_path(ctl):
     assert bench(ctl, od.BENCH_STEPS) == n
     assert np.count_nonzero(rec.measured) > n // 2
     print(f"\nreceiver thread, {n} steps: {int(rec.miss.sum())} misses")
+
+
+def test_another_masters_setpoints_are_a_rogue_torque_not_ours(ctl):
+    """A third node sends its own RPDO1 to drive 1 all along: the drive applies it now and
+    then, the controller never takes it for its own (it is no echo of ours), so the torque
+    check aborts the run."""
+    import threading
+
+    import can
+
+    stop = threading.Event()
+
+    def rogue():
+        bus = can.Bus(interface="socketcan", channel="vcan0")
+        try:
+            while not stop.wait(0.0002):
+                bus.send(can.Message(arbitration_id=codec.DRIVE_RPDO_IDS[0],
+                                     data=codec.encode_rpdo(0x0F, 1500), is_extended_id=False))
+        finally:
+            bus.shutdown()
+
+    t = threading.Thread(target=rogue, daemon=True)
+    t.start()
+    try:
+        rec = ctl.run(zero, 20000, x0_hint=X0)
+    finally:
+        stop.set()
+        t.join()
+    assert rec.aborted and "drive 1 applies 1500 per mille" in rec.abort_reason
+    assert any("RPDO 0x201 = 0f00dc05 on the bus that this controller did not send" in e
+               for e in rec.errors)
+    assert rec.frames_rx["bad_id"] > 0

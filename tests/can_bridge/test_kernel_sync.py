@@ -8,7 +8,6 @@ from __future__ import annotations
 import time
 
 import can
-import numpy as np
 import pytest
 
 from can_bridge import codec
@@ -156,14 +155,14 @@ def test_the_answer_read_while_waiting_reaches_the_loop_in_order(wire):
 
 
 
-@pytest.mark.parametrize("late", [0.3, 3.0])   # in periods: within the poll window, or after it
+@pytest.mark.parametrize("late", [0.3, 3.0])   # in periods: while it polls, or after
 def test_polling_for_sync_finds_it_early_or_late(virtual_bus, late):
     import threading
 
     channel = virtual_bus.split(":", 1)[1]
     kernel = can.Bus(interface="virtual", channel=channel)
     answers = open_bus(virtual_bus, codec.ENCODER_IDS)
-    ks = KernelSync(parse_spec(virtual_bus), T, 0.0, 1 << 16, timeout=1.0, spin=0.5 * T)
+    ks = KernelSync(parse_spec(virtual_bus), T, 0.0, 1 << 16, timeout=1.0, poll=True)
     rec = RunRecord.allocate(10, T, "realtime", "encoders", "alpha-beta")
 
     def sync(j):
