@@ -30,7 +30,8 @@ Timing (`timing`):
             deterministic; a plant that does not answer within `measure_timeout` aborts.
   realtime  on SocketCAN (`sync` auto or kernel) the kernel's broadcast manager sends SYNC
             every period and each step is timed from its SYNC's kernel timestamp, its
-            deadline one interval later (`can_bridge.kernel_sync`). Elsewhere (or `sync`
+            deadline one interval later (`can_bridge.kernel_sync`; the loop polls for
+            SYNC while `spin` > 0). Elsewhere (or `sync`
             = loop) SYNC j leaves at t0 + j T on the monotonic clock (sleep, then spin the last
             `spin` s). The answer to SYNC j is awaited until the deadline t0 + (j+1) T; a
             policy that returns after the deadline is a deadline miss: the next SYNC goes

@@ -81,7 +81,8 @@ class WireSettings(Settings):
     rx: RxPath = choice(RxPath.INLINE)
     sched: Scheduling = choice(Scheduling.DEFAULT)  # the loop's thread during a run, the stand-in's process
     rcvbuf: int = number(1 << 20, positive=True, integer=True)   # bytes: the controller's hot sockets
-    spin: float = number(2e-4, nonneg=True)        # s the loop's own SYNC producer spins before a SYNC
+    spin: float = number(2e-4, nonneg=True)        # s the loop's own SYNC producer spins before a
+                                                   # SYNC; with the kernel's: > 0 polls for it
     max_missed: int = number(20, positive=True, integer=True)    # consecutive misses that abort a run
     # the controller's other timeouts
     sdo_timeout: float = number(0.5, positive=True)        # s for one SDO answer
