@@ -31,13 +31,13 @@ Timing (`timing`):
   realtime  on SocketCAN (`sync` auto or kernel) the kernel's broadcast manager sends SYNC
             every period and each step is timed from its SYNC's kernel timestamp, its
             deadline one interval later (`can_bridge.kernel_sync`; the loop polls for
-            SYNC while `spin` > 0). Elsewhere (or `sync`
-            = loop) SYNC j leaves at t0 + j T on the monotonic clock (sleep, then spin the last
-            `spin` s). The answer to SYNC j is awaited until the deadline t0 + (j+1) T; a
-            policy that returns after the deadline is a deadline miss: the next SYNC goes
-            out first and the late setpoints after it (so they miss their cycle; the
-            drive holds its previous setpoint). A missing measurement at the deadline is a
-            miss too (no policy call); `max_missed` consecutive misses abort. The loop's
+            SYNC while `spin` > 0). Elsewhere (or `sync` = loop) SYNC j leaves at t0 + j T
+            on the monotonic clock (sleep, then spin the last `spin` s), the deadline of
+            its answer is t0 + (j+1) T. Either way, a policy that returns after the
+            deadline is a deadline miss: the next SYNC goes out first and the late
+            setpoints after it (so they miss their cycle; the drive holds its previous
+            setpoint). A missing measurement at the deadline is a miss too (no policy
+            call); `max_missed` consecutive misses abort. The loop's
             own SYNC producer shares its thread: an overrun delays the next SYNC (recorded
             in t_sync / period_error); the schedule itself never slips, late SYNC slots are
             sent back to back until it is caught up. The kernel's does not wait for the
