@@ -132,10 +132,8 @@ class KernelSync:
         rec = self._rec
         if self.pending and j > 0 and not rec.miss[j - 1]:   # echoed after this SYNC: late
             rec.miss[j - 1], rec.miss_reason[j - 1] = True, MissReason.SEND_LATE
-        hook = self._hook
-        if hook is not None:
-            hook(can.Message(timestamp=ts, arbitration_id=codec.SYNC_ID, data=data,
-                             is_extended_id=False, is_rx=False), "tx")
+        if self._hook is not None:
+            self._log(data, ts)
         t = self._t = ts - self._offset
         self.deadline = t + self.interval
         return t
@@ -170,6 +168,16 @@ class KernelSync:
                 self._echo(j, k, fid, data)
             elif fid == ERROR_FRAME:
                 self._cnt["rx_error_frames"] += 1
+
+    def _log(self, data: bytes, ts: float) -> None:
+        """The kernel's SYNC to the frame tap, as sent by us (a tap with `raw` gets no
+        can.Message built)."""
+        raw = getattr(self._hook, "raw", None)
+        if raw is not None:
+            raw("tx", codec.SYNC_ID, data)
+        else:
+            self._hook(can.Message(timestamp=ts, arbitration_id=codec.SYNC_ID, data=data,
+                                   is_extended_id=False, is_rx=False), "tx")
 
     def _echo(self, j: int, k: int, fid: int, data: bytes) -> None:
         q = self._expect[k]
@@ -206,8 +214,7 @@ class KernelSync:
             if fid == codec.SYNC_ID:
                 self.sent += 1
                 if self._hook is not None:
-                    self._hook(can.Message(timestamp=ts, arbitration_id=fid, data=data,
-                                           is_extended_id=False, is_rx=False), "tx")
+                    self._log(data, ts)
 
     def close(self) -> None:
         self.stop()
