@@ -308,10 +308,10 @@ def main(argv: Optional[list[str]] = None) -> int:
     p.add_argument("--strict", action="store_true", help="real time: the default watchdogs")
     p.add_argument("--no-probe", action="store_true", help="real time: no pause probe beside it")
     p.add_argument("--sched", choices=choices(Scheduling), default=Scheduling.DEFAULT.value,
-                   help="scheduling policy of both processes (see can_bridge.ports.set_scheduling)")
+                   help="scheduling policy of both processes (see can_bridge.host.set_scheduling)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
-    from can_bridge.ports import set_scheduling
+    from can_bridge.host import set_scheduling
     set_scheduling(args.sched)
     results = {}
     if args.what in ("codec", "all"):

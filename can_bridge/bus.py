@@ -151,7 +151,21 @@ def open_bus(spec: str | BusSpec, filters: Optional[Iterable[int]] = None,
             raise UserError(f"bus {bs.text!r}: cannot open ({'; '.join(parts)})") from None
     if rcvbuf and isinstance(getattr(bus, "socket", None), socket.socket):
         _raise_rcvbuf(bus.socket, rcvbuf)
+    if filters is not None and not can_filters:
+        _receive_nothing(bus)
     return bus
+
+
+def _receive_nothing(bus: can.BusABC) -> None:
+    """A bus that only sends (python-can reads an empty filter list as "everything": a
+    socket that is never read would take a copy of every frame on the bus)."""
+    if isinstance(bus, VirtualBus):
+        bus.queue.accept, bus.queue.masks = frozenset(), None
+        _bump_routes()
+    elif isinstance(getattr(bus, "socket", None), socket.socket):
+        bus.socket.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER, b"")
+    else:
+        bus.set_filters([{"can_id": 0x7FF, "can_mask": 0x7FF, "extended": True}])   # none we use
 
 
 def _construct(bs: BusSpec, can_filters) -> can.BusABC:

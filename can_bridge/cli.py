@@ -15,7 +15,7 @@ import signal
 import sys
 from typing import Optional
 
-from can_bridge.settings import PlantSettings, Scheduling, SetpointTiming
+from can_bridge.settings import AnswerOrder, PlantSettings, Scheduling, SetpointTiming
 from plants.errors import UserError, run_command
 from plants.fields import choices
 from plants.params import parse_overrides
@@ -45,14 +45,22 @@ def add_plant_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--encoder-noise", type=float, default=0.0, metavar="RAD",
                    help="Gaussian angle noise before 12-bit quantisation (default 0)")
     p.add_argument("--seed", type=int, default=0, help="seed of the encoder noise (default 0)")
-    p.add_argument("--sched", choices=choices(Scheduling), default=Scheduling.DEFAULT.value,
-                   help="process scheduling: batch = SCHED_BATCH, fewer context switches on "
-                        "a single CPU (see can_bridge.ports.set_scheduling)")
+    p.add_argument("--sched", choices=choices(Scheduling), default=Scheduling.AUTO.value,
+                   help="process scheduling: auto = SCHED_FIFO where permitted (default), "
+                        "batch = SCHED_BATCH (see can_bridge.host.set_scheduling)")
+    p.add_argument("--no-reset", action="store_true",
+                   help="refuse bench resets, as a robot does: the arm stays where each trial "
+                        "left it and the controller homes it")
+    p.add_argument("--answer-order", choices=choices(AnswerOrder), default=AnswerOrder.ARBITRATION.value,
+                   help="order of the answer to SYNC on the wire (default arbitration: by CAN id, "
+                        "the drives' TPDOs first, as on a real bus)")
 
 
 def plant_settings(args) -> PlantSettings:
     return PlantSettings(fmu=args.fmu or "", params=parse_overrides(args.param),
-                         encoder_noise=args.encoder_noise, seed=args.seed)
+                         encoder_noise=args.encoder_noise, seed=args.seed,
+                         reset=not args.no_reset, answer_order=args.answer_order,
+                         sched=args.sched)
 
 
 def register(subparsers) -> None:
@@ -91,18 +99,23 @@ def _spec(args):
                         x0=None if x0 is None else tuple(x0), truth_stream=args.truth,
                         sync_timeout=args.sync_timeout, sync_loss_cycles=args.sync_loss_cycles,
                         rpdo_timeout=args.rpdo_timeout,
-                        null_plant=args.null_plant, sched=Scheduling(args.sched))
+                        null_plant=args.null_plant, sched=Scheduling(args.sched))   # = plant.sched
 
 
 def cmd_plant(args) -> int:
-    from can_bridge.ports import set_scheduling
+    from can_bridge.host import set_scheduling
+
+    from can_bridge import host
 
     spec = _spec(args)
     parent = os.environ.get("HIL_PARENT_PID")
     if args.spec_json and parent and os.getppid() != int(parent):
         return 0    # started for a parent that is already gone: no orphan
     set_scheduling(spec.sched)
+    host.place("device")     # before any thread starts: they inherit it
+    host.lock_memory()
     node = spec.node()
+    host.freeze_heap()
 
     def on_signal(signum, frame):
         node.stop()

@@ -66,7 +66,7 @@ service (SDO/NMT/heartbeat/EMCY) path, with timestamps.
 Bench services (simulator only, node 0x20): `reset_plant(x0)` (SDO; the real robot's
 equivalent is a homing move), `configure_bench(truth_stream=, setpoint_timing=)`.
 Ground truth is not this class's business: `plant_node.TruthRecorder` (in-process) or
-`plant_node.TruthListener` (other process) collect it beside the run.
+`truth.TruthTap` (other process, from the tapped truth frames) collect it beside the run.
 """
 
 from __future__ import annotations
@@ -82,11 +82,13 @@ import numpy as np
 
 from can_bridge import cia402_master, codec, conformance, od
 from can_bridge.bus import FrameHook
-from can_bridge.cia402 import CW_DISABLE_VOLTAGE, CW_SHUTDOWN, MODE_CST, State, state_from_statusword
+from can_bridge.cia402 import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_SHUTDOWN, MODE_CST,
+                               State, state_from_statusword)
 from can_bridge.cia402_master import DriveError
 from can_bridge.estimator import Unwrapper, make_estimator
 from can_bridge.node import CanNode
-from can_bridge.ports import thread_scheduling
+from can_bridge import host
+from can_bridge.host import thread_scheduling
 from can_bridge.record import RunRecord
 from can_bridge.settings import (EstimatorName, RxPath, Scheduling, Sensing, SetpointTiming,
                                  SyncSource, Timing)
@@ -107,6 +109,37 @@ def _enum(enum, value, what: str):
                         + ", ".join(e.value for e in enum)) from None
 
 
+def _whose(rec: RunRecord, code: Optional[int], rpdo_timeout: int, period: float) -> str:
+    """A drive's watchdog fault, explained from the run's own record: whose lateness starved
+    it (the controller's misses, its SYNC's gaps) or that the controller was on time."""
+    from can_bridge.record import MissReason
+    j = int(np.count_nonzero(np.isfinite(rec.t_sync))) - 1    # the step of the abort
+    if code == codec.EMCY_RPDO_TIMEOUT:
+        lo = max(0, j - rpdo_timeout - 2)
+        missed = [k for k in range(lo, min(j, rec.n_steps)) if rec.miss[k]]
+        if not missed:
+            return (f": the controller sent a setpoint in every one of the {j - lo} periods before "
+                    "it (lost on the wire, or the drive's watchdog is shorter than configured?)")
+        reasons: dict[str, int] = {}
+        for k in missed:
+            r = MissReason(int(rec.miss_reason[k]))
+            reasons[r.name.lower()] = reasons.get(r.name.lower(), 0) + 1
+        mine = sum(1 for k in missed if not MissReason(int(rec.miss_reason[k])).device)
+        who = "the controller's own lateness" if mine * 2 >= len(missed) else "the device's answers"
+        return (f": no setpoint in time for {len(missed)} of the {j - lo} SYNCs before it: the "
+                f"controller missed steps {missed[0]}-{missed[-1]} ("
+                + ", ".join(f"{n} {name}" for name, n in reasons.items()) + f"); {who}")
+    if code == codec.EMCY_SYNC_TIMEOUT:
+        gaps = np.diff(rec.t_sync[np.isfinite(rec.t_sync)])
+        if len(gaps):
+            return (f": the longest SYNC interval of the run was {gaps.max() * 1e3:.3g} ms "
+                    f"(period {period * 1e3:g} ms)")
+    if code == codec.EMCY_HEARTBEAT and rec.pause_s > 0.05:
+        return (f": the controller itself did not run for {rec.pause_s * 1e3:.3g} ms at step "
+                f"{rec.pause_at} (its heartbeat stopped with it)")
+    return ""
+
+
 class ControllerNode(CanNode):
     """The controller's end (see the module docstring). `bus` is a spec for
     `can_bridge.bus.open_bus` ("virtual", "socketcan:vcan0", "pcan:PCAN_USBBUS1", ...)."""
@@ -124,6 +157,7 @@ class ControllerNode(CanNode):
                  rpdo_timeout: int = 10, sync: str | SyncSource = SyncSource.AUTO,
                  sync_trim: float = 0.0, rx: str | RxPath = RxPath.INLINE,
                  rcvbuf: int = 1 << 20, sched: str | Scheduling = Scheduling.DEFAULT,
+                 busy_wait: bool = True, answer_reserve: float = 2.5e-4,
                  on_frame: Optional[FrameHook] = None) -> None:
         self.timing = _enum(Timing, timing, "timing")
         self.sensing = _enum(Sensing, sensing, "sensing")
@@ -139,7 +173,7 @@ class ControllerNode(CanNode):
                             ("max_missed", max_missed, 1), ("rcvbuf", rcvbuf, 1)):
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise UserError(f"{name} {v!r}: expected an integer >= {lo}")
-        for name, v in (("spin", spin), ("sync_trim", sync_trim)):
+        for name, v in (("spin", spin), ("sync_trim", sync_trim), ("answer_reserve", answer_reserve)):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and 0 <= v < period):
                 raise UserError(f"{name} {v!r}: expected seconds >= 0 and less than the period {period!r}")
         if heartbeat_timeout_ms <= heartbeat_ms or heartbeat_timeout_ms > 0xFFFF:
@@ -159,6 +193,8 @@ class ControllerNode(CanNode):
         self.max_bad_readings = int(max_bad_readings)
         self.max_missed = int(max_missed)
         self.spin = float(spin)
+        self.busy_wait = bool(busy_wait)
+        self.answer_reserve = float(answer_reserve)
         self.heartbeat_ms = heartbeat_ms
         self.heartbeat_timeout_ms = heartbeat_timeout_ms
         self.torque_tolerance = torque_tolerance
@@ -167,8 +203,10 @@ class ControllerNode(CanNode):
         self.sync_trim = float(sync_trim)
         self.rcvbuf = rcvbuf
         self._ksync = None          # can_bridge.kernel_sync.KernelSync, opened on first use
+        self.loop_heartbeat = 0.0   # s: the loop sends the master heartbeat this often (_quiet)
         self._heartbeat = None      # the master heartbeat's cyclic send task
         self.has_bench = False
+        self.can_reset = False      # the bench resets the arm to x0 (else: home it)
         self.connected = False
         self.enabled = False
         self._truth_on = False
@@ -302,6 +340,7 @@ class ControllerNode(CanNode):
             self.sdo_write(n, od.MODES_OF_OPERATION, struct.pack("<b", MODE_CST))
             cia402_master.check_mode(self.sdo_read, n, " (cyclic synchronous torque)")
         if self.has_bench:
+            self.can_reset = bool(self.sdo_read(codec.BENCH_NODE, od.BENCH_RESET_AVAILABLE, fmt="<B"))
             period = self.sdo_read(codec.BENCH_NODE, od.BENCH_PERIOD, fmt="<d")
             if abs(period - self.period) > 1e-12 * max(1.0, self.period):
                 raise DriveError(f"the plant steps {period:g} s per SYNC, the controller runs at "
@@ -378,12 +417,21 @@ class ControllerNode(CanNode):
         """Bench only: put the FMU back to x0 (default: the plant's x0). The SDO response
         to 0x2000 comes after the reset. On the real robot this is a homing move."""
         self._need_bench("reset_plant")
+        if not self.can_reset:
+            raise UserError(f"reset_plant: the bench on {self.spec.text} does not reset the arm "
+                            "(a plant started with --no-reset): home it instead")
         if x0 is not None:
             x = np.asarray(x0, dtype=float).reshape(6)
             if not np.all(np.isfinite(x)):
                 raise UserError(f"x0 must be finite, got {x.tolist()}")
             self.sdo_write(codec.BENCH_NODE, od.BENCH_X0, struct.pack("<6d", *x))
         self.sdo_write(codec.BENCH_NODE, od.BENCH_COMMAND, bytes((od.BENCH_RESET,)))
+
+    def mark_trial(self) -> None:
+        """Bench only: a trial starts where the arm is (homed, not reset): the stand-in's
+        fault windows count it as they count a reset."""
+        self._need_bench("mark_trial")
+        self.sdo_write(codec.BENCH_NODE, od.BENCH_COMMAND, bytes((od.BENCH_MARK,)))
 
     def _need_bench(self, what: str) -> None:
         if not self.connected and not self.has_bench:
@@ -435,8 +483,11 @@ class ControllerNode(CanNode):
 
     # ------------------------------------------------------------------ the run
     def run(self, policy: Policy, n_steps: int, *, x0_hint: Optional[Sequence[float]] = None,
-            timing: Optional[str] = None, enable: bool = True) -> RunRecord:
-        """One trial of n_steps setpoints (n_steps + 1 SYNCs); see the module docstring."""
+            timing: Optional[str] = None, enable: bool = True, until=None,
+            start_check=None) -> RunRecord:
+        """One trial of n_steps setpoints (n_steps + 1 SYNCs); see the module docstring.
+        `until(j, x) -> bool` ends the run early (homing); `start_check(x0) -> str` refuses
+        the measured start with that message (see sync_loop.run_loop)."""
         timing = _enum(Timing, timing or self.timing, "timing")
         if not isinstance(n_steps, (int, np.integer)) or n_steps < 0:
             raise UserError(f"n_steps {n_steps!r}: expected an integer >= 0")
@@ -449,14 +500,19 @@ class ControllerNode(CanNode):
             hint = list(np.asarray(x0_hint, dtype=float).reshape(-1)[:3])
         unwrap.reset(hint)
         cnt = {"tx_sync": 0, "tx_rpdo": 0, "rx_encoder": 0, "rx_tpdo": 0, "rx_truth": 0,
-               "rx_stale": 0, "rx_bad_id": 0, "rx_bad_length": 0, "rx_error_frames": 0,
+               "rx_stale": 0, "rx_duplicate": 0, "rx_bad_id": 0, "rx_bad_length": 0,
+               "rx_error_frames": 0, "rx_heartbeat": 0, "tx_heartbeat": 0, "tx_hold": 0,
                "invalid_readings": 0, "lost_readings": 0}
 
         self.port.drain()
         emcy0 = len(self.emcy)
         sync = self._kernel_sync() if timing == Timing.REALTIME else None
-        rx = None
+        self._quiet(True, timing, sync is not None)
         restore = thread_scheduling(self.sched)   # the loop's thread, for this run
+        cpus = host.cpus()
+        if timing == Timing.REALTIME:   # a CPU of its own where there are two, memory locked
+            host.place("loop")
+            host.lock_memory()
         gc_was_on = gc.isenabled()
         gc.disable()   # a collection pauses for ms: not inside the 1 kHz loop
         self._base = (self.port.tx, self.port.rx)   # the record's totals count this run only
@@ -464,15 +520,15 @@ class ControllerNode(CanNode):
             if enable:
                 self.enable(timing=timing)
             if sync is not None:
-                if self.rx == RxPath.THREAD:
-                    from can_bridge.rx_thread import RxThread
-                    rx = RxThread(self.port)
-                sync.start(n_steps, rec, cnt, self.port.send_many, self.on_frame,
-                           rx.recv if rx is not None else self.port.recv)
-            run_loop(self, policy, n_steps, timing, rec, est, unwrap, cnt, sync=sync)
+                first = [(fid, codec.encode_rpdo(CW_ENABLE_OPERATION, 0)) for fid in codec.DRIVE_RPDO_IDS]
+                sync.start(n_steps, rec, cnt, self.port, first=first, busy=self.busy_wait)
+            run_loop(self, policy, n_steps, timing, rec, est, unwrap, cnt, sync=sync,
+                     until=until, start_check=start_check)
         except Abort as exc:
             rec.errors.extend(self.disable(safe=True))   # first the drives, then the story
             why = str(exc) + (self.last_emcy(exc.node) if exc.node is not None else "")
+            if exc.node is not None:
+                why += _whose(rec, self._emcy_code(exc.node), self.rpdo_timeout, self.period)
             rec.aborted, rec.abort_reason = True, why
             rec.errors.insert(0, why)
         except BaseException as exc:    # Ctrl-C, bus errors, bugs: safe state, then raise
@@ -488,13 +544,40 @@ class ControllerNode(CanNode):
             if sync is not None:    # the drives are safe: now the kernel's SYNC stops
                 rec.errors.extend(sync.stop())
                 rec.t0, rec.sync = rec.t_sync[0], "kernel"
-            if rx is not None:
-                rx.stop()
+            self._quiet(False, timing)
             restore()
+            host.unplace(cpus)
             if gc_was_on:
                 gc.enable()
         self._finish(rec, cnt, emcy0, sync)
         return rec
+
+    def _quiet(self, on: bool, timing: Timing, kernel: bool = False) -> None:
+        """A run's service path: no thread of this process wakes for periodic frames. The
+        heartbeats (the nodes', and ours when the kernel sends it) come through the hot path,
+        where the loop logs them and spots a boot-up; the service path keeps SDO answers and
+        EMCY. A master heartbeat sent by a thread (interfaces without a broadcast manager) is
+        sent by the loop itself in real time (`loop_heartbeat`): a thread that must take the
+        interpreter lock on time costs the loop its own timing."""
+        import can
+        task = self._heartbeat
+        threaded = isinstance(task, can.broadcastmanager.ThreadBasedCyclicSendTask)
+        sdo = tuple(codec.SDO_TX_BASE + n for n in codec.SDO_NODES)
+        # ours only where the kernel sends it: a send from this process is logged as it leaves
+        periodic = codec.HEARTBEAT_IDS + (() if threaded else (codec.MASTER_HEARTBEAT_ID,))
+        if on:
+            from can_bridge.kernel_sync import STREAM_IDS
+            self.refilter(self.hot_ids + periodic + (STREAM_IDS if kernel else ()),
+                          sdo + codec.EMCY_IDS)
+        else:
+            self.refilter(self.hot_ids, self.svc_ids)
+        self.loop_heartbeat = 0.0
+        if timing == Timing.REALTIME and threaded:
+            if on:
+                task.stop()
+                self.loop_heartbeat = self.heartbeat_ms * 1e-3
+            else:
+                task.start()
 
     def _kernel_capable(self) -> bool:
         from can_bridge.kernel_sync import bcm_available
@@ -514,6 +597,7 @@ class ControllerNode(CanNode):
     def _finish(self, rec: RunRecord, cnt: dict, emcy0: int, sync=None) -> None:
         kernel = sync.sent if sync is not None else 0   # SYNCs the kernel sent for us
         rec.frames_tx = {"sync": cnt["tx_sync"], "rpdo": cnt["tx_rpdo"],
+                         "heartbeat": cnt["tx_heartbeat"], "held": cnt["tx_hold"],
                          "total": self.port.tx - self._base[0] + kernel}
         rec.frames_rx = {k[3:] if k.startswith("rx_") else k: v for k, v in cnt.items()
                          if not k.startswith("tx_")}
@@ -524,11 +608,16 @@ class ControllerNode(CanNode):
 
     def last_emcy(self, node: int) -> str:
         """", EMCY 0xCODE" of the node's latest emergency message, or ""."""
-        time.sleep(0.01)   # the EMCY may still be on its way through the service path
+        code = self._emcy_code(node)
+        return "" if code is None else f", EMCY 0x{code:04X}"
+
+    def _emcy_code(self, node: int) -> Optional[int]:
+        if not any(n == node for n, *_ in self.emcy):
+            time.sleep(0.01)   # the EMCY may still be on its way through the service path
         for n, code, reg, _t in reversed(self.emcy):
             if n == node:
-                return f", EMCY 0x{code:04X}"
-        return ""
+                return code
+        return None
 
     # ------------------------------------------------------------------ lifetime
     def close(self) -> None:

@@ -594,8 +594,9 @@ class FaultLayer:
         return self
 
     # ---- trial and step bookkeeping
-    def new_trial(self, plant) -> None:
-        """At the bench reset (the service thread; no SYNC flows)."""
+    def new_trial(self, plant, reset: bool = True) -> None:
+        """At the bench reset, or a trial mark without one (the service thread; no SYNC
+        flows): parameter changes need the reset."""
         self.trial += 1
         self._next = 0
         self.step = -1
@@ -605,7 +606,7 @@ class FaultLayer:
             q.clear()
         if self.port is not None:
             self.port.new_trial()
-        if self.params:
+        if self.params and reset:
             self._apply_params(plant)
 
     def on_sync(self) -> int:

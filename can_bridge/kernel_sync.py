@@ -4,18 +4,23 @@ The broadcast manager (CAN_BCM; python-can's `send_periodic` on the socketcan in
 a TX_SETUP) sends SYNC: the 240 frames with counters 1..240 cycled every `period - trim`,
 n + 1 of them, then it stops by itself. Its timer re-arms from its own expiry, so a kernel
 whose timers fire L late stretches every period by L; `trim` ([wire] sync_trim) takes that
-off. The loop no longer paces SYNC, it waits for it: a socket of its own (SYNC and the
-RPDO identifiers) sees every SYNC the kernel sent and every setpoint the controller sent in
-wire order (the loopback of vcan and of echo-capable drivers is that order), each with the
-kernel's receive timestamp:
+off. The loop does not pace SYNC, it reads it: during a run the controller's hot socket
+also receives SYNC and, with CAN_RAW_RECV_OWN_MSGS, the controller's own setpoints, so one
+socket holds everything in wire order (the loopback of vcan and of echo-capable drivers is
+that order), each frame with the kernel's receive timestamp:
 
-- step j is timed from SYNC j's timestamp; its deadline is one interval later, before SYNC
-  j + 1 can leave (the loop wakes for the plant's answer, not for SYNC: one wake-up a step);
+- step j starts when SYNC j is read; its time is SYNC j's timestamp; its deadline is one
+  interval later. Frames read before SYNC j (a late answer to j-1) go to the loop, which
+  counts them stale; reading stops at SYNC j+1, so a step's answer is exactly what came
+  between its SYNC and the next;
 - a drive latched at SYNC j the last of our setpoints whose echo came before SYNC j, per
   drive; setpoints not echoed by then missed their slot (SEND_LATE), whatever the user-space
   clock said;
 - an RPDO that is no echo of ours is another master's: counted (bad_id) and never taken for
   ours, so the torque check still sees what it makes a drive do.
+
+One socket, one receive per poll: in the UML guest a syscall costs ~25 us of a 1 ms step.
+Frames are logged here as the loop would (SYNC as sent by us, echoes not twice).
 
 Stopping: `stop()` (TX_DELETE) whenever a run ends, aborts or raises, after the drives are
 safe; if the process dies, the kernel closes the BCM socket and deletes the task with it, so
@@ -27,18 +32,17 @@ import math
 import socket
 import time
 from collections import deque
-from typing import Callable, Optional
+from typing import Optional
 
 import can
 
 from can_bridge import bus as canbus
 from can_bridge import codec
-from can_bridge.bus import ERROR_FRAME
-from can_bridge.ports import make_port
 from can_bridge.record import MissReason
 from can_bridge.sync_loop import Abort
 
 _RPDO = {fid: k for k, fid in enumerate(codec.DRIVE_RPDO_IDS)}
+STREAM_IDS = (codec.SYNC_ID,) + codec.DRIVE_RPDO_IDS   # what the hot socket adds for a run
 
 
 def bcm_available() -> bool:
@@ -65,156 +69,186 @@ def epoch_offset() -> float:
 
 class KernelSync:
     """The kernel's SYNC task and the controller's view of the wire (module docstring).
-    Per run: `start`, then `wait(j)` at every step, setpoints through `send_many`, `stop`."""
+    Per run: `start`, `go`, then `wait(j)` at every step, frames through `recv`, setpoints
+    through `send_many`, `stop`."""
 
     def __init__(self, spec: canbus.BusSpec, period: float, trim: float, rcvbuf: int,
                  timeout: float, poll: bool = False) -> None:
         self.period, self.interval = period, period - trim
         self.timeout = timeout      # s: SYNC j must follow SYNC j-1 within this
-        self.poll = poll            # busy-poll for SYNC instead of sleeping until the answer
-        self._bus = canbus.open_bus(spec, (codec.SYNC_ID,) + codec.DRIVE_RPDO_IDS, rcvbuf=rcvbuf)
-        self.port = make_port(self._bus)
+        self.poll = poll            # (kept for the settings; the stream is polled when busy)
+        self._bus = canbus.open_bus(spec, ())      # the broadcast manager's: receives nothing
         self._frames = [can.Message(arbitration_id=codec.SYNC_ID, data=codec.encode_sync(c),
                                     is_extended_id=False)
                         for c in range(1, codec.SYNC_COUNTER_MAX + 1)]
         self._task = None
+        self.port = None
         self.sent = 0
         self.deadline = math.nan
         self.latched = [0, 0, 0]
 
-    def start(self, n: int, rec, cnt: dict, send_many: Callable, hook: Optional[Callable],
-              recv: Callable) -> None:
-        """Start n + 1 SYNCs (the first leaves at once). `send_many` is the hot port's,
-        `recv` the hot receive path, `hook` the frame tap."""
-        self.port.drain()
-        self._hot = recv
-        self._held: deque = deque()    # hot frames read while waiting for a SYNC
-        self._send, self._hook, self._rec, self._cnt = send_many, hook, rec, cnt
+    def start(self, n: int, rec, cnt: dict, port, first=(), busy: bool = False) -> None:
+        """Start n + 1 SYNCs (the first leaves at once). `port`: the controller's hot
+        SocketcanPort (its filter already takes SYNC and the RPDO ids: ControllerNode);
+        `first`: setpoints sent before SYNC 0; `busy`: poll, never sleep."""
+        self.port = port
+        self._own_msgs(1)
+        self.busy = busy
+        self._recv = port.recv_stamped
+        self._rec, self._cnt = rec, cnt
+        self._held: deque = deque()    # frames for the loop, read while looking for a SYNC
+        self._syncs: deque = deque()   # SYNCs read, not yet taken by wait()
         self.latched = [0, 0, 0]
         self._expect = (deque(), deque(), deque())   # our setpoints not yet seen on the wire
         self.pending = 0
         self.sent = 0
+        self._stopping = False
         self._offset = epoch_offset()
+        self._refresh = 256         # steps between re-reads of the clocks' offset
         self._last = time.time()
-        self._t = math.nan          # SYNC j-1 on the loop's clock
-        # the loop's first receive timeout (run_loop halves T until it fits the interval):
-        # the same SO_RCVTIMEO for both, no setsockopt between them
-        self._wait = self.period
+        self._j = -1
+        self._wait = self.period    # the blocking receive's timeout (not busy)
         while self._wait > self.interval and self._wait > self.period / 64:
             self._wait *= 0.5
+        port.drain()
+        if first:
+            self.send_many(list(first))
+        self._n = n
+
+    def go(self) -> None:
+        """SYNC 0 leaves now (the loop calls this when it is ready to read it: starting the
+        task earlier leaves the loop behind from its first step, milliseconds in the UML
+        guest, and a drive that sees no setpoint for 10 SYNCs faults)."""
+        self._last = time.time()
         self._task = self._bus.send_periodic(self._frames, self.interval,
-                                             duration=(n + 1.5) * self.interval, store_task=False)
+                                             duration=(self._n + 1.5) * self.interval,
+                                             store_task=False)
 
-    def recv(self, timeout: Optional[float]):
-        """The loop's receive: what `wait` took off the hot path first."""
-        if self._held:
-            return self._held.popleft()
-        return self._hot(timeout)
+    def _own_msgs(self, on: int) -> None:
+        """Our own frames back on the hot socket, in wire order (SocketCAN; a virtual bus
+        in the tests is opened with receive_own_messages)."""
+        sock = getattr(self.port, "sock", None)
+        if sock is not None:
+            sock.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_RECV_OWN_MSGS, on)
 
-    def wait(self, j: int) -> float:
-        """SYNC j: its time on the wire, on the loop's clock; sets `deadline`. The loop does
-        not wake for SYNC: it waits for the answer (which follows SYNC on the wire), then
-        reads SYNC's timestamp, which is there by then."""
-        c = j % codec.SYNC_COUNTER_MAX + 1
-        hot, held, wait = self._hot, self._held, self._wait
-        r = self._poll(j, c) if self.poll and j > 0 else None
-        while r is None:        # answer first: SYNC j is on the socket by then, echoes before it
-            f = hot(wait)
-            if f is not None:
-                held.append(f)
-            r = self._scan(j, c)
-            if r is None and time.time() > self._last + self.timeout:
-                raise Abort(f"SYNC {j}: not on the bus within {self.timeout:g} s of the previous "
-                            "one (the kernel's SYNC task stopped?)")
-        data, ts = r
-        self._last = ts
-        self.sent += 1
-        rec = self._rec
-        if self.pending and j > 0 and not rec.miss[j - 1]:   # echoed after this SYNC: late
-            rec.miss[j - 1], rec.miss_reason[j - 1] = True, MissReason.SEND_LATE
-        if self._hook is not None:
-            self._log(data, ts)
-        t = self._t = ts - self._offset
-        self.deadline = t + self.interval
-        return t
-
-    def _poll(self, j: int, c: int):
-        """Busy-poll for SYNC j until one interval after it was due: a CPU that idles until
-        the kernel's timer wakes it starts late (0.1-1 ms in the UML guest), one that polls
-        does not. Each poll is a syscall, where the plant's wake-up preempts the loop."""
-        now = time.perf_counter
-        end = self._t + 2 * self.interval
+    # ---- the stream
+    def _take(self, timeout: Optional[float]):
+        """The next frame for the loop (id, data, time), or None: our echoes are accounted
+        for (the latch), a SYNC is kept for wait() (and ends the step's frames)."""
         while True:
-            r = self._scan(j, c)
-            if r is not None or now() > end:
-                return r
-
-    def _scan(self, j: int, c: int):
-        """What the wire socket holds, up to SYNC j: (data, time) of SYNC j, or None."""
-        recv = self.port.recv_stamped
-        while True:
-            r = recv(0.0)
+            r = self._recv(timeout)
             if r is None:
                 return None
             fid, data, ts = r
             if fid == codec.SYNC_ID:
-                if len(data) == 1 and data[0] == c:
-                    return data, ts
-                raise Abort(f"SYNC {j}: a SYNC with counter {data.hex() or 'none'} on the bus, "
-                            f"expected {c:02x}: another SYNC producer, or frames lost on the "
-                            "controller's socket")
+                self._syncs.append((data, ts))
+                return None
             k = _RPDO.get(fid)
             if k is not None:
-                self._echo(j, k, fid, data)
-            elif fid == ERROR_FRAME:
-                self._cnt["rx_error_frames"] += 1
+                self._echo(k, fid, data, ts)
+                timeout = 0.0
+                continue
+            return self.port.tap(r)         # the answer, or a stranger: logged as received
+
+    def recv(self, timeout: Optional[float]):
+        """The loop's receive: what this step's SYNC brought, up to the next SYNC."""
+        if self._held:
+            return self._held.popleft()
+        if self._syncs:
+            return None       # the next step has begun: its frames wait for it
+        return self._take(timeout)
+
+    def wait(self, j: int) -> tuple[float, float]:
+        """SYNC j: its time on the wire, on the loop's clock and on the frames' (the
+        kernel's); sets `deadline`. Frames read before it go to the loop (stale there)."""
+        c = j % codec.SYNC_COUNTER_MAX + 1
+        held, k = self._held, 0
+        tmo = 0.0 if self.busy else self._wait
+        while not self._syncs:
+            f = self._take(tmo)
+            if f is not None:
+                held.append(f)
+                continue
+            k += 1
+            if (not self.busy or k % 64 == 0) and time.time() > self._last + self.timeout:
+                raise Abort(f"SYNC {j}: not on the bus within {self.timeout:g} s of the previous "
+                            "one (the kernel's SYNC task stopped?)")
+        data, ts = self._syncs.popleft()
+        if len(data) != 1 or data[0] != c:
+            raise Abort(f"SYNC {j}: a SYNC with counter {data.hex() or 'none'} on the bus, "
+                        f"expected {c:02x}: another SYNC producer, or frames lost on the "
+                        "controller's socket")
+        if j % self._refresh == 0:
+            self._offset = epoch_offset()
+        self._last = ts
+        self.sent += 1
+        self._j = j
+        rec = self._rec
+        if self.pending and j > 0 and not rec.miss[j - 1]:   # echoed after this SYNC: late
+            rec.miss[j - 1], rec.miss_reason[j - 1] = True, MissReason.SEND_LATE
+        self._log(data, ts)
+        t = ts - self._offset
+        self.deadline = t + self.interval
+        return t, ts
 
     def _log(self, data: bytes, ts: float) -> None:
-        """The kernel's SYNC to the frame tap, as sent by us (a tap with `raw` gets no
-        can.Message built)."""
-        raw = getattr(self._hook, "raw", None)
-        if raw is not None:
-            raw("tx", codec.SYNC_ID, data)
-        else:
-            self._hook(can.Message(timestamp=ts, arbitration_id=codec.SYNC_ID, data=data,
+        """The kernel's SYNC to the frame tap, as sent by us."""
+        port = self.port
+        if port._raw is not None:
+            port._raw("tx", codec.SYNC_ID, data, ts)
+        elif port._hook is not None:
+            port._hook(can.Message(timestamp=ts, arbitration_id=codec.SYNC_ID, data=data,
                                    is_extended_id=False, is_rx=False), "tx")
 
-    def _echo(self, j: int, k: int, fid: int, data: bytes) -> None:
+    def _echo(self, k: int, fid: int, data: bytes, ts: float) -> None:
         q = self._expect[k]
         if q and q[0] == data:
             q.popleft()
             self.pending -= 1
             self.latched[k] = codec.decode_rpdo(data)[1]
             return
+        if self._stopping:      # the run is over: our disable frames (logged when sent)
+            return
         self._cnt["rx_bad_id"] += 1
+        port = self.port
+        if port._raw is not None:      # another master's: on the bus, so in the log
+            port._raw("rx", fid, data, ts)
         if len(self._rec.errors) < 50:
-            self._rec.errors.append(f"SYNC {j}: RPDO 0x{fid:03X} = {data.hex()} on the bus that "
-                                    "this controller did not send (another master?)")
+            self._rec.errors.append(f"SYNC {self._j}: RPDO 0x{fid:03X} = {data.hex()} on the bus "
+                                    "that this controller did not send (another master?)")
 
     def send_many(self, frames) -> None:
-        self._send(frames)
+        self.port.send_many(frames)
         for fid, data in frames:
             self._expect[_RPDO[fid]].append(data)
         self.pending += len(frames)
 
     def stop(self) -> list[str]:
-        """TX_DELETE of this run's task (a no-op once stopped); returns the problems met."""
+        """TX_DELETE of this run's task (a no-op once stopped); returns the problems met.
+        The SYNCs after the last step (an abort) are counted and logged."""
         task, self._task = self._task, None
         if task is None:
             return []
+        problems = []
+        self._stopping = True
         try:
             task.stop()
         except Exception as exc:   # the interface went down: closing the socket deletes it
-            return [f"SYNC task: TX_DELETE failed ({exc})"]
-        while True:   # the SYNCs after the last step (an abort): counted, logged
-            r = self.port.recv_stamped(0.0)
-            if r is None:
-                return []
-            fid, data, ts = r
-            if fid == codec.SYNC_ID:
+            problems.append(f"SYNC task: TX_DELETE failed ({exc})")
+        try:
+            for data, ts in self._syncs:
                 self.sent += 1
-                if self._hook is not None:
+                self._log(data, ts)
+            self._syncs.clear()
+            while self._take(0.0) is not None or self._syncs:
+                while self._syncs:
+                    data, ts = self._syncs.popleft()
+                    self.sent += 1
                     self._log(data, ts)
+            self._own_msgs(0)
+        except OSError as exc:
+            problems.append(f"SYNC task: {exc}")
+        return problems
 
     def close(self) -> None:
         self.stop()

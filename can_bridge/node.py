@@ -22,14 +22,18 @@ from can_bridge.ports import make_port
 class FrameTap(can.Listener):
     """Forwards frames received on the service path to the node's current hook. A frame of
     the node's own (`own_ids`: sent by the kernel's broadcast manager, seen through the
-    bus's loopback) is reported as "tx"."""
+    bus's loopback) is reported as "tx". Frames keep their receive time where it is on
+    time.time()'s clock (SocketCAN, the virtual bus), else they are stamped here."""
 
     def __init__(self, node: "CanNode") -> None:
         self.node = node
+        self.restamp = not (node.spec.is_socketcan or node.spec.is_virtual)
 
     def on_message_received(self, msg: can.Message) -> None:
         hook = self.node.on_frame
         if hook is not None:
+            if self.restamp or not msg.timestamp:
+                msg.timestamp = time.time()
             hook(msg, "tx" if msg.arbitration_id in self.node.own_ids else "rx")
 
 
@@ -38,10 +42,11 @@ def tap_sends(bus: can.BusABC, node: "CanNode") -> None:
     send = bus.send
 
     def tapped(msg, timeout=None):
+        t = time.time()     # before it leaves: before its answer's receive time
         send(msg, timeout)
         hook = node.on_frame
         if hook is not None:
-            hook(can.Message(timestamp=time.time(), arbitration_id=msg.arbitration_id,
+            hook(can.Message(timestamp=t, arbitration_id=msg.arbitration_id,
                              data=bytes(msg.data), is_extended_id=msg.is_extended_id,
                              is_remote_frame=msg.is_remote_frame, is_rx=False), "tx")
 
@@ -61,9 +66,11 @@ class CanNode:
         self._on_frame = on_frame
         self.own_ids = frozenset(own_ids)
         self._closed = True
+        self.hot_ids, self.svc_ids = tuple(hot_ids), tuple(svc_ids)
         self._hot_bus = canbus.open_bus(self.spec, hot_ids, rcvbuf=rcvbuf)
         try:
             self.port = make_port(self._hot_bus, on_frame)
+            self.port.own_ids = self.own_ids
             self._svc_bus = canbus.open_bus(self.spec, svc_ids)
             tap_sends(self._svc_bus, self)
             self.network = canopen.Network(self._svc_bus)
@@ -86,6 +93,12 @@ class CanNode:
     def on_frame(self, hook: Optional[FrameHook]) -> None:
         self._on_frame = hook
         self.port.on_frame = hook
+
+    def refilter(self, hot_ids: Iterable[int], svc_ids: Iterable[int]) -> None:
+        """Move identifiers between the two paths (a run takes the service path's periodic
+        frames onto the hot path: its thread then does not wake for them)."""
+        self._hot_bus.set_filters(canbus.exact_filters(hot_ids))
+        self._svc_bus.set_filters(canbus.exact_filters(svc_ids))
 
     def _close_buses(self) -> None:
         try:

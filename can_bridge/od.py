@@ -72,8 +72,10 @@ BENCH_MISSED_SETPOINTS = 0x2006
 BENCH_PERIOD = 0x2007
 BENCH_SETPOINTS_RECEIVED = 0x2008
 BENCH_BAD_FRAMES = 0x2009
+BENCH_RESET_AVAILABLE = 0x200A   # 1: the bench resets the FMU (0x2000); 0: it refuses (a robot)
 
-BENCH_RESET = 1             # value of BENCH_COMMAND
+BENCH_RESET = 1             # value of BENCH_COMMAND: reset the FMU to x0 (a trial starts)
+BENCH_MARK = 2              # ... a trial starts where the arm is (no reset; homed by the controller)
 
 DEVICE_TYPE_DRIVE = 0x00020192      # CiA 402 drive, servo
 DEVICE_TYPE_ENCODER = 0x00010196    # CiA 406 encoder, single turn
@@ -265,6 +267,7 @@ BENCH = _sorted(
     *_var(BENCH_PERIOD, "Control period", "REAL64", "ro", 0.0),
     *_var(BENCH_SETPOINTS_RECEIVED, "Setpoints received", "UNSIGNED32", "ro", 0),
     *_var(BENCH_BAD_FRAMES, "Bad frames", "UNSIGNED32", "ro", 0),
+    *_var(BENCH_RESET_AVAILABLE, "Reset available", "UNSIGNED8", "ro", 1),
 )
 
 

@@ -7,6 +7,8 @@ encoder nodes 0x11-0x13, and one bench-only node 0x20 for the simulator's servic
 Per SYNC (the plant's clock: simulated time advances only with SYNC, one control period
 per SYNC; idle wall-clock time between runs is not simulated):
 
+  0. RPDO1 is synchronous (transmission type 1): what a drive received since the last SYNC
+     (the latest frame; CiA 301's buffer) takes effect now, controlword and target torque;
   1. each drive takes the torque for the period that ends at this SYNC: the target torque
      0x6071 latched from its RPDO1, saturated at max torque 0x6072 (per mille; bit 11
      "internal limit" in the statusword) and zero unless the drive is in Operation
@@ -22,14 +24,15 @@ per SYNC; idle wall-clock time between runs is not simulated):
      -> Fault, zero torque, EMCY 0x8250.
   2. advance the FMU by one period (`doStep`), except on the first SYNC after a reset
      (or after start-up), which samples the start state x0 without stepping;
-  3. send, in this order, each encoder frame (the FMU's q quantised to 12 bits, status
-     bits, the answered SYNC counter), the bench truth frames if the truth stream is on,
-     and TPDO1 of each drive (statusword, torque actual = the torque of the period just
-     simulated; the drives' frames close the burst). PDOs are sent only by nodes in NMT
-     Operational.
+  3. send the answer: each encoder frame (the FMU's q quantised to 12 bits, status bits,
+     the answered SYNC counter), the bench truth frames if the truth stream is on, and TPDO1
+     of each drive (statusword, torque actual = the torque of the period just simulated),
+     in `answer_order`: "arbitration" (default: by CAN id, as devices answering one SYNC
+     reach a real bus: the drives' 0x181-0x183 first), "encoders-first" or "interleaved".
+     PDOs are sent only by nodes in NMT Operational.
 
-Controlwords (RPDO1 or SDO 0x6040) act on reception; leaving Operation enabled zeroes the
-torque of the period in progress. Watchdogs of a drive in Operation enabled, as its master
+Controlwords by SDO (0x6040) act on reception, by RPDO1 at the next SYNC; leaving Operation
+enabled zeroes the torque of the period in progress. Watchdogs of a drive in Operation enabled, as its master
 configures them (the controller writes both before every trial):
   - SYNC: no SYNC for `sync_loss_cycles` communication cycles (0x1006, us) after the first
     SYNC since enabling -> Fault + EMCY 0x8100; with 0x1006 = 0 (SYNC not periodic, as in
@@ -51,7 +54,8 @@ bench node's services:
 
     0x2000 u8     write 1: reset the FMU to x0 (re-applies parameter overrides); the SDO
                   response is sent after the reset, so it is the acknowledgement. The real
-                  robot's equivalent is a homing move.
+                  robot's equivalent is a homing move. Write 2: a trial starts where the arm
+                  is (after the controller homed it): counted by the fault layer, no reset.
     0x2001 domain x0: six little-endian float64 (q1..q3, qd1..qd3); read: current x0
     0x2002 u8     truth stream: 1 = send Bench_Truth1..3 (float32 q, qd) after the
                   encoder frames of every SYNC (ground truth / ideal sensing)
@@ -60,6 +64,9 @@ bench node's services:
     0x2006 u32    missed setpoints, summed over the three drives
     0x2007 f64    control period [s] (one FMU doStep per SYNC)
     0x2008 u32    setpoints (RPDO1) received;  0x2009 u32 frames refused (bad ID / length)
+    0x200A u8     reset available: 0 with `reset=False` (`hil plant --no-reset`): the bench
+                  refuses 0x2000 (abort 0x08000022) and the arm stays where a trial left it,
+                  coasting under friction and cables when SYNC resumes, as a robot does
 
 Heartbeats (0x700 + node) every `heartbeat_ms`; boot-up messages at start and after
 NMT reset node.
@@ -70,7 +77,10 @@ ground truth, float64); `encoders.noise_std` (rad, Gaussian before quantisation)
 rewrite or drop a reading (fault injection); `inject_fault(drive, code)`.
 
 Runs in a thread (`start()`, in-process on the virtual bus) or in the foreground
-(`serve_forever()`, what `hil plant --bus socketcan:vcan0` does in its own process).
+(`serve_forever()`, what `hil plant --bus socketcan:vcan0` does in its own process). The
+master's heartbeat is consumed on the hot path; on SocketCAN the hot path wakes for SYNC
+only (`ports.PacedPort`): RPDOs and heartbeats wait on their own socket until the next SYNC,
+as a synchronous RPDO does, so a step costs the process one wake-up.
 The plant is anything with reset(x0=None) -> x (6,), step(tau) -> x (6,), `time` and
 close(); by default `fmus.runtime.ArmFMU`.
 """
@@ -91,12 +101,18 @@ from can_bridge.cia402 import Drive402, State
 from can_bridge.encoders import Encoders
 from can_bridge.node import CanNode
 from can_bridge.plant_services import PdoChannel, PlantServices
-from can_bridge.settings import SetpointTiming
+from can_bridge.settings import AnswerOrder, SetpointTiming
 from plants.errors import UserError
 
 log = logging.getLogger(__name__)
 
 _POLL = 0.05   # s: longest hot-loop receive timeout (stop() latency)
+
+
+# slots: encoders 0-2, truth 3-5, drives 6-8; arbitration = ascending CAN id
+_ORDERS = {AnswerOrder.ARBITRATION: (6, 7, 8, 0, 1, 2, 3, 4, 5),
+           AnswerOrder.ENCODERS_FIRST: (0, 1, 2, 3, 4, 5, 6, 7, 8),
+           AnswerOrder.INTERLEAVED: (0, 6, 1, 7, 2, 8, 3, 4, 5)}
 
 
 class PlantLike(Protocol):
@@ -123,7 +139,7 @@ class _DriveIO:
 
     __slots__ = ("sm", "latched", "pending", "fresh", "armed", "consecutive_missed",
                  "missed", "rpdo_rx", "applied", "max_torque", "cycle_us", "hb_node", "hb_ms",
-                 "rpdo", "tpdo", "history")
+                 "rpdo", "tpdo", "history", "rx")
 
     def __init__(self, max_torque: int) -> None:
         self.sm = Drive402()
@@ -146,6 +162,7 @@ class _DriveIO:
     def clear(self) -> None:
         self.latched = 0
         self.pending = 0
+        self.rx = None        # RPDO1 received since the last SYNC: (controlword, target)
         self.fresh = False
         self.armed = False
         self.consecutive_missed = 0
@@ -163,6 +180,7 @@ class PlantNode(PlantServices, CanNode):
                  rpdo_timeout: int = 10, heartbeat_ms: int = 200, truth_stream: bool = False,
                  encoder_noise: float = 0.0, encoder_offsets: Optional[Sequence[float]] = None,
                  seed: Optional[int] = None, max_torque: int = codec.TORQUE_LIMIT_PERMILLE,
+                 answer_order: str | AnswerOrder = AnswerOrder.ARBITRATION, reset: bool = True,
                  on_step: Optional[Callable[[PlantStep], None]] = None,
                  on_frame: Optional[canbus.FrameHook] = None) -> None:
         try:
@@ -170,6 +188,12 @@ class PlantNode(PlantServices, CanNode):
         except ValueError:
             raise UserError(f"setpoint timing {setpoint_timing!r}: expected one of "
                             + ", ".join(t.value for t in SetpointTiming)) from None
+        try:
+            self.answer_order = AnswerOrder(answer_order)
+        except ValueError:
+            raise UserError(f"answer order {answer_order!r}: expected one of "
+                            + ", ".join(o.value for o in AnswerOrder)) from None
+        self.can_reset = bool(reset)
         if not (period > 0 and math.isfinite(period)):
             raise UserError(f"period {period!r}: expected a positive number of seconds")
         if isinstance(rpdo_timeout, bool) or not isinstance(rpdo_timeout, int) or rpdo_timeout < 1:
@@ -225,12 +249,24 @@ class PlantNode(PlantServices, CanNode):
         self._in_sender = False
         self.in_foreground = False    # serve_forever: the process is the plant (hil plant)
         self._pump_lock = threading.RLock()
-        hot_ids = (codec.SYNC_ID,) + codec.DRIVE_RPDO_IDS
-        svc_ids = ((codec.NMT_ID, codec.MASTER_HEARTBEAT_ID)   # every node has an SDO server
+        self._order = _ORDERS[self.answer_order]
+        data_ids = codec.DRIVE_RPDO_IDS + (codec.MASTER_HEARTBEAT_ID,)
+        self._data_bus = None
+        paced = canbus.parse_spec(bus).is_socketcan if isinstance(bus, str) else bus.is_socketcan
+        hot_ids = (codec.SYNC_ID,) + (() if paced else data_ids)
+        svc_ids = ((codec.NMT_ID,)   # every node has an SDO server
                    + tuple(codec.SDO_RX_BASE + n for n in codec.ALL_NODES))
         try:
             super().__init__(bus, hot_ids, svc_ids, on_frame)
+            if paced:   # wakes for SYNC only (see the module docstring)
+                from can_bridge.ports import PacedPort, SocketcanPort, make_port
+                self._data_bus = canbus.open_bus(self.spec, data_ids)
+                data = make_port(self._data_bus)
+                if isinstance(self.port, SocketcanPort) and isinstance(data, SocketcanPort):
+                    self.port = PacedPort(self.port, data, on_frame)
         except BaseException:
+            if self._data_bus is not None:
+                self._data_bus.shutdown()
             if self._owns_plant:
                 self.plant.close()
             raise
@@ -245,7 +281,6 @@ class PlantNode(PlantServices, CanNode):
         for n, node in self.local.items():
             self._serve(n, node)
         net.subscribe(codec.NMT_ID, self._on_nmt)   # after the nodes' own NMT handlers
-        net.subscribe(codec.MASTER_HEARTBEAT_ID, self._on_master_heartbeat)
         for node in self.local.values():          # boot-up message, then pre-operational,
             node.nmt.send_command(codec.NMT_RESET_NODE)        # all before the SDO servers
             node.nmt.send_command(codec.NMT_PRE_OPERATIONAL)   # answer (the controller
@@ -286,7 +321,7 @@ class PlantNode(PlantServices, CanNode):
                 t = min(t, self._last_hb + d.hb_ms * 1e-3)
         self._wd_at = t
 
-    def _on_master_heartbeat(self, can_id, data, timestamp) -> None:
+    def _on_master_heartbeat(self) -> None:
         with self._lock:
             self._last_hb = time.monotonic()
             self._arm_watchdogs()
@@ -356,6 +391,12 @@ class PlantNode(PlantServices, CanNode):
             self.stats["resets"] += 1
             return self.x.copy()
 
+    def mark_trial(self) -> None:
+        """Bench: a trial starts where the arm is (no reset): the fault layer counts it."""
+        with self._lock:
+            if self.faults is not None:
+                self.faults.new_trial(self.plant, reset=False)
+
     @property
     def applied_torque(self) -> tuple[float, float, float]:
         """The torques [N m] applied over the period that ended at the last SYNC."""
@@ -368,9 +409,25 @@ class PlantNode(PlantServices, CanNode):
         self.step_callbacks.remove(fn)
 
     # ------------------------------------------------------------------ hot loop
+    def _take_rpdos(self) -> None:
+        """The synchronous RPDOs received since the last SYNC take effect (lock held)."""
+        for i, d in enumerate(self.drives):
+            rx = d.rx
+            if rx is None:
+                continue
+            d.rx = None
+            cw, target = rx
+            if not d.sm.holds(cw):
+                self._controlword(i, cw)
+            if d.sm.state == State.OPERATION_ENABLED:
+                d.latched = target
+                d.fresh = True
+                d.armed = True
+
     def _on_sync(self, counter: int) -> None:
         drives = self.drives
         with self._lock:
+            self._take_rpdos()
             enabled = State.OPERATION_ENABLED
             self._sync_armed = (drives[0].sm.state == enabled or drives[1].sm.state == enabled
                                 or drives[2].sm.state == enabled)
@@ -415,23 +472,23 @@ class PlantNode(PlantServices, CanNode):
             x = self.x
             xl = x.tolist()     # Python floats: the per-joint arithmetic below is scalar
             k = self._k
-            # order on the wire: encoders, bench truth, drive TPDOs (the drives' frames
-            # close the burst; the controller uses that to spot a lost encoder reading)
-            frames: list[tuple[int, Optional[bytes]]] = []
+            # the answer, in answer_order (see the module docstring)
             nmt = self.nmt_state
             op = codec.NMT_OPERATIONAL
             enc = self._enc_frames = self.encoders.frames(k, xl, counter)
+            slots: list = [None] * 9      # encoders 0-2, truth 3-5, drives 6-8
             for i, n in enumerate(codec.ENCODER_NODES):
                 if nmt[n] == op and enc[i] is not None:
-                    frames.append((codec.ENCODER_IDS[i], enc[i]))
+                    slots[i] = (codec.ENCODER_IDS[i], enc[i])
             if self.truth_stream and nmt[codec.BENCH_NODE] == op:
                 for i in range(3):
-                    frames.append((codec.TRUTH_IDS[i], codec.encode_truth(xl[i], xl[3 + i])))
+                    slots[3 + i] = (codec.TRUTH_IDS[i], codec.encode_truth(xl[i], xl[3 + i]))
             for i, n in enumerate(codec.DRIVE_NODES):
                 d = drives[i]
                 if nmt[n] == op and d.tpdo.valid:
-                    frames.append((codec.DRIVE_TPDO_IDS[i],
-                                   codec.encode_tpdo(d.sm.statusword(), d.applied)))
+                    slots[6 + i] = (codec.DRIVE_TPDO_IDS[i],
+                                    codec.encode_tpdo(d.sm.statusword(), d.applied))
+            frames = [slots[i] for i in self._order if slots[i] is not None]
             self._arm_watchdogs()
             callbacks = self.step_callbacks
             step = PlantStep(k, counter, self.plant.time, x.copy(), self._tau) if callbacks else None
@@ -446,22 +503,14 @@ class PlantNode(PlantServices, CanNode):
         if len(data) != 4:
             self._bad(f"RPDO1 of drive {i + 1}: {len(data)} data bytes, expected 4")
             return
-        cw, target = codec.decode_rpdo(data)
         with self._lock:
             d = self.drives[i]
             if self.nmt_state[codec.DRIVE_NODES[i]] != codec.NMT_OPERATIONAL or not d.rpdo.valid:
                 self.stats["rpdo_ignored"] += 1
                 return
-            if not d.sm.holds(cw):
-                self._controlword(i, cw)
+            d.rx = codec.decode_rpdo(data)    # synchronous: takes effect at the next SYNC
             d.rpdo_rx += 1
             self.stats["rpdo"] += 1
-            if d.sm.state == State.OPERATION_ENABLED:
-                d.latched = target
-                d.fresh = True
-                d.armed = True
-        if self._emcy_queue:
-            self._flush_emcy()
 
     def _bad(self, why: str) -> None:
         self.stats["bad_frames"] += 1
@@ -481,6 +530,8 @@ class PlantNode(PlantServices, CanNode):
             self._on_sync(self._counter)
         elif fid in self._rpdo_index:
             self._on_rpdo(self._rpdo_index[fid], data)
+        elif fid == codec.MASTER_HEARTBEAT_ID:
+            self._on_master_heartbeat()
         elif fid == canbus.ERROR_FRAME:
             self.stats["error_frames"] += 1
         else:
@@ -503,10 +554,13 @@ class PlantNode(PlantServices, CanNode):
         recv = self.port.recv
         now = time.monotonic
         in_sender = self._in_sender
+        sync_id = codec.SYNC_ID
+        tmo = 0.0
+        unclocked = 0    # frames handled since the clock was last read
         try:
             while not self._stop.is_set():
-                t = now()
                 if in_sender:    # frames are handled by their senders: only the watchdogs
+                    t = now()
                     if t < self._wd_at:
                         self._stop.wait(min(_POLL, self._wd_at - t))
                         continue
@@ -515,18 +569,33 @@ class PlantNode(PlantServices, CanNode):
                         if now() >= self._wd_at:
                             self._watchdog(now())
                     continue
+                r = recv(tmo)
+                if r is not None:
+                    self._handle(*r)
+                    if r[0] != sync_id:
+                        unclocked += 1
+                        if unclocked < 8:   # more may be queued: no clock read for each
+                            continue
+                        t = now()
+                    else:
+                        t = self._last_sync      # read by the SYNC's handler
+                else:
+                    t = now()
+                unclocked = 0
                 if t >= self._wd_at:
                     # past a deadline: first what is queued (this thread may have been off
                     # the CPU while SYNC arrived); only an empty queue is a loss
                     r = recv(0.0)
                     if r is None:
                         self._watchdog(now())
-                        continue
-                else:
-                    r = recv(min(_POLL, self._wd_at - t))
-                    if r is None:
-                        continue
-                self._handle(*r)
+                    else:
+                        self._handle(*r)
+                    tmo = 0.0
+                    continue
+                # power-of-two fractions of _POLL: the socket's timeout rarely changes
+                left, tmo = self._wd_at - t, _POLL
+                while tmo > left and tmo > 1e-4:
+                    tmo *= 0.5
         except Exception as exc:   # never die silently: record, make the drives safe
             log.exception("plant node loop failed")
             self.errors.append(f"plant loop failed: {type(exc).__name__}: {exc}")
@@ -575,6 +644,8 @@ class PlantNode(PlantServices, CanNode):
             except Exception:
                 pass
         self._close_buses()
+        if self._data_bus is not None:
+            self._data_bus.shutdown()
         if self._owns_plant:
             self.plant.close()
 

@@ -219,6 +219,7 @@ class PlantServices:
                         objects.BENCH_PERIOD: lambda: self.period,
                         objects.BENCH_SETPOINTS_RECEIVED: lambda: self.stats["rpdo"],
                         objects.BENCH_BAD_FRAMES: lambda: self.stats["bad_frames"],
+                        objects.BENCH_RESET_AVAILABLE: lambda: int(self.can_reset),
                     }.get(index)
                     return None if live is None else live()
                 if n in codec.ENCODER_NODES and index in (objects.ENCODER_WORD,
@@ -274,7 +275,11 @@ class PlantServices:
                 elif n == codec.BENCH_NODE:
                     if index == objects.BENCH_COMMAND:
                         if data[0] == objects.BENCH_RESET:
+                            if not self.can_reset:   # a robot: the arm stays where it is
+                                raise SdoAbortedError(objects.ABORT_DEVICE_STATE)
                             self.reset()
+                        elif data[0] == objects.BENCH_MARK:
+                            self.mark_trial()
                         elif data[0] != 0:
                             raise SdoAbortedError(objects.ABORT_VALUE_RANGE)
                     elif index == objects.BENCH_X0:

@@ -1,14 +1,21 @@
-"""Ports (`make_port(bus)`): the per-frame hot path of one node. `send(id, data)` and
-`recv(timeout) -> (id, data) | None` avoid constructing `can.Message` objects; on
-SocketCAN they talk to the bus's raw socket directly (one syscall per frame, the receive
-timeout as SO_RCVTIMEO), which matters in slow-syscall environments such as the UML
-guest (python-can's generic recv costs ~8 syscalls there). A port counts frames in both
-directions and calls `on_frame(msg, direction)` ("tx"/"rx", `msg` a `can.Message` with a
-timestamp in seconds since the epoch) for every frame when a hook is set; without one
-nothing is built.
+"""Ports (`make_port(bus)`): the per-frame hot path of one node. `send(id, data)`,
+`recv(timeout) -> (id, data) | None` and `recv_frame(timeout) -> (id, data, time) | None`
+avoid constructing `can.Message` objects; on SocketCAN they talk to the bus's raw socket
+directly (recvmmsg / sendmmsg, the receive timeout as SO_RCVTIMEO), which matters in
+slow-syscall environments such as the UML guest (a syscall, a clock read included, costs
+~25 us there; python-can's generic recv makes ~8).
+
+Time: a received frame's time is when it reached the bus: the kernel's receive timestamp on
+SocketCAN, the sender's clock on the virtual bus, both on time.time()'s clock (`stamps`
+True), so the loop can tell a frame that came after its SYNC from one that came before,
+whatever order it reads them in. Other interfaces stamp on their own clocks (`stamps`
+False). A port counts frames in both directions and reports every frame to its hook:
+`hook.raw(direction, id, data, time)` when the hook has one (no can.Message built; sent
+frames are stamped once per burst, before it leaves), else `hook(msg, direction)`.
 """
 from __future__ import annotations
 
+import collections
 import errno
 import os
 import socket
@@ -20,8 +27,6 @@ import can
 
 from can_bridge.bus import (CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG, ERROR_FRAME, FrameHook,
                             VirtualBus)
-from can_bridge.settings import Scheduling
-from plants.errors import UserError
 
 _CAN_FRAME = struct.Struct("=IB3x8s")
 _TIMESPEC = struct.Struct("@ll")
@@ -31,12 +36,16 @@ _CMSG_HDR = struct.Struct("@Nii")   # cmsg_len, cmsg_level, cmsg_type
 class Port:
     """Hot path of one node on one bus: raw send/recv plus counters and a frame hook."""
 
+    stamps = False   # a received frame's time is on time.time()'s clock (module docstring)
+    poll_timeout = 0.0   # s a busy-waiting loop blocks per poll (VirtualPort: see there)
+
     def __init__(self, bus: can.BusABC, on_frame: Optional[FrameHook] = None) -> None:
         self.bus = bus
         self.on_frame = on_frame
         self.tx = 0
         self.rx = 0
         self.error_frames = 0
+        self.own_ids: frozenset = frozenset()   # received but ours (the kernel sent them): "tx"
 
     @property
     def on_frame(self) -> Optional[FrameHook]:
@@ -52,13 +61,15 @@ class Port:
     # subclasses implement _send(id, data) and _recv(timeout) -> (id, data, ts) | None, where
     # a frame that is not a standard data frame comes as (ERROR_FRAME, its can.Message, ts)
     def send(self, arb_id: int, data: bytes) -> None:
+        hook = self._hook
+        t = time.time() if hook is not None else 0.0   # before it leaves: before any answer
         self._send(arb_id, data)
         self.tx += 1
         if self._raw is not None:
-            self._raw("tx", arb_id, data)
-        elif self._hook is not None:
-            self._hook(can.Message(timestamp=time.time(), arbitration_id=arb_id, data=data,
-                                   is_extended_id=False, is_rx=False), "tx")
+            self._raw("tx", arb_id, data, t)
+        elif hook is not None:
+            hook(can.Message(timestamp=t, arbitration_id=arb_id, data=data,
+                             is_extended_id=False, is_rx=False), "tx")
 
     def send_many(self, frames) -> None:
         """Send [(id, data), ...] in order (one syscall on SocketCAN)."""
@@ -68,22 +79,35 @@ class Port:
     def recv(self, timeout: Optional[float]) -> Optional[tuple[int, bytes]]:
         """Next frame as (id, data), or None after `timeout` s. id is ERROR_FRAME for an
         error/remote/extended frame (counted in `error_frames`, never a measurement)."""
+        r = self.recv_frame(timeout)
+        return None if r is None else (r[0], r[1])
+
+    def recv_frame(self, timeout: Optional[float]) -> Optional[tuple[int, bytes, float]]:
+        """Next frame as (id, data, time it reached the bus), see `recv` and `stamps`."""
         r = self._recv(timeout)
         if r is None:
             return None
         self.rx += 1
+        return self.tap(r)
+
+    def tap(self, r):
+        """A received frame (id, data, time) to the hook, as `recv_frame` returns it (for a
+        reader of `recv_stamped` that keeps the frame: kernel_sync)."""
         arb_id, data, ts = r
         if arb_id == ERROR_FRAME:   # rare: the frame as it was (id, flags), for the log
             self.error_frames += 1
             if self._hook is not None:
                 self._hook(data, "rx")
-            return arb_id, bytes(data.data)
+            return arb_id, bytes(data.data), ts
+        if not ts:
+            ts = time.time()
         if self._raw is not None:
-            self._raw("rx", arb_id, data)
+            self._raw("tx" if arb_id in self.own_ids else "rx", arb_id, data, ts)
         elif self._hook is not None:
-            self._hook(can.Message(timestamp=ts or time.time(), arbitration_id=arb_id,
-                                   data=data, is_extended_id=False, is_rx=True), "rx")
-        return arb_id, data
+            own = arb_id in self.own_ids
+            self._hook(can.Message(timestamp=ts, arbitration_id=arb_id, data=data,
+                                   is_extended_id=False, is_rx=not own), "tx" if own else "rx")
+        return arb_id, data, ts
 
     def drain(self) -> int:
         """Discard everything already received (the frame hook still sees it); returns how
@@ -126,6 +150,12 @@ def _odd_frame(can_id: int, dlc: int, data: bytes, ts: float, size: int = 16) ->
 
 
 class VirtualPort(Port):
+    stamps = True
+    # a peer in this process (a plant thread) needs the interpreter lock to answer: a busy
+    # loop's poll blocks briefly instead of spinning with the lock held (an in-sender peer
+    # has answered before the poll, which then returns at once)
+    poll_timeout = 5e-5
+
     def _send(self, arb_id: int, data: bytes) -> None:
         self.bus.send_raw(arb_id, data)
 
@@ -190,6 +220,8 @@ class SocketcanPort(Port):
     timestamps included); the receive timeout is SO_RCVTIMEO (set only when it changes).
     Falls back to one send/recv per frame where sendmmsg is unavailable."""
 
+    stamps = True
+
     def __init__(self, bus: can.BusABC, on_frame: Optional[FrameHook] = None) -> None:
         super().__init__(bus, on_frame)
         self.sock: socket.socket = bus.socket
@@ -232,6 +264,7 @@ class SocketcanPort(Port):
         buf = mm.buf
         for i, (arb_id, data) in enumerate(frames):
             _CAN_FRAME.pack_into(buf, 16 * i, arb_id, len(data), data)
+        t = time.time() if self._hook is not None else 0.0   # one stamp for the burst
         done = 0
         attempt = 0
         while done < n:
@@ -247,11 +280,10 @@ class SocketcanPort(Port):
         self.tx += n
         if self._raw is not None:
             for arb_id, data in frames:
-                self._raw("tx", arb_id, data)
+                self._raw("tx", arb_id, data, t)
         elif self._hook is not None:
-            ts = time.time()
             for arb_id, data in frames:
-                self._hook(can.Message(timestamp=ts, arbitration_id=arb_id, data=data,
+                self._hook(can.Message(timestamp=t, arbitration_id=arb_id, data=data,
                                        is_extended_id=False, is_rx=False), "tx")
 
     def _recv(self, timeout):
@@ -299,6 +331,24 @@ class SocketcanPort(Port):
         self._rx_i = 1
         return out[0]
 
+    def take_queued(self) -> list:
+        """Every frame queued now, (id, data, time) each, without the hook or counting: one
+        recvmmsg unless it comes back full (PacedPort's drain)."""
+        out = self._rx[self._rx_i:]
+        self._rx, self._rx_i = [], 0
+        while True:
+            r = self._recv(0.0)
+            if r is None:
+                return out
+            out.append(r)
+            if self._mm_rx is None:
+                continue
+            out.extend(self._rx[self._rx_i:])
+            full = len(self._rx) >= self._mm_rx.n
+            self._rx, self._rx_i = [], 0
+            if not full:
+                return out
+
     def _recv_one(self, timeout):
         try:
             if timeout is not None and timeout <= 0:
@@ -326,6 +376,65 @@ class SocketcanPort(Port):
         return buf, ts
 
 
+class PacedPort(Port):
+    """Two SocketCAN sockets as one port, for a device that acts on SYNC: it blocks on the
+    `pace` socket (SYNC) only, and whenever that wakes it, it reads what the `data` socket
+    (RPDOs, heartbeats) holds, and hands everything out in wire order (by the kernel's
+    receive stamps). A synchronous RPDO waits for its SYNC anyway, so the device wakes once
+    a step instead of twice (in the UML guest a wake-up costs ~0.2 ms of a 1 ms step). It
+    sends through the pace socket."""
+
+    stamps = True
+
+    def __init__(self, pace: SocketcanPort, data: SocketcanPort,
+                 on_frame: Optional[FrameHook] = None) -> None:
+        self.pace, self.data = pace, data
+        self._ready: collections.deque = collections.deque()
+        super().__init__(pace.bus, on_frame)
+
+    @Port.on_frame.setter
+    def on_frame(self, hook: Optional[FrameHook]) -> None:
+        Port.on_frame.fset(self, hook)
+        self.pace.on_frame = hook        # what it sends is tapped there
+
+    @property
+    def tx(self) -> int:
+        return self.pace.tx
+
+    @tx.setter
+    def tx(self, v: int) -> None:
+        pass                              # counted by the pace port
+
+    def send(self, arb_id: int, data: bytes) -> None:
+        self.pace.send(arb_id, data)
+
+    def send_many(self, frames) -> None:
+        self.pace.send_many(frames)
+
+    def _recv(self, timeout):
+        ready = self._ready
+        if ready:
+            return ready.popleft()
+        r = self.pace._recv(timeout)
+        frames = []
+        if r is not None:
+            pace = self.pace
+            frames.append(r)
+            frames.extend(pace._rx[pace._rx_i:])   # the rest of its batch, already read
+            pace._rx_i = len(pace._rx)
+        frames.extend(self.data.take_queued())
+        if not frames:
+            return None
+        if len(frames) > 1:
+            frames.sort(key=_stamp)
+        ready.extend(frames[1:])
+        return frames[0]
+
+
+def _stamp(frame) -> float:
+    return frame[2]
+
+
 def make_port(bus: can.BusABC, on_frame: Optional[FrameHook] = None) -> Port:
     if isinstance(bus, VirtualBus):
         return VirtualPort(bus, on_frame)
@@ -333,47 +442,3 @@ def make_port(bus: can.BusABC, on_frame: Optional[FrameHook] = None) -> Port:
                                                            socket.socket):
         return SocketcanPort(bus, on_frame)
     return Port(bus, on_frame)
-
-
-def set_scheduling(policy: str) -> None:
-    """Scheduling policy of this process (inherited by processes it starts).
-
-    "default" leaves it alone. "batch" selects SCHED_BATCH: a task woken by a frame does
-    not preempt the running one, so a burst sent with one sendmmsg is received with one
-    recvmmsg instead of a context switch per frame. It pays on a single CPU (the UML
-    guest: ~400 -> ~280 us per lockstep step) and costs wake-up latency on a loaded
-    multi-core host. "fifo" selects SCHED_FIFO at priority FIFO_PRIORITY (root, or
-    CAP_SYS_NICE): equal-priority tasks do not preempt each other either, and nothing of
-    normal priority delays them; for the kernel's SYNC (its loop blocks, it never spins:
-    the loop's own SYNC producer spins `spin` s per period, which a FIFO plant on the same
-    CPU waits out)."""
-    try:
-        policy = Scheduling(policy)
-    except ValueError:
-        raise UserError(f"scheduling policy {policy!r}: expected one of "
-                        + ", ".join(s.value for s in Scheduling)) from None
-    if policy == Scheduling.DEFAULT:
-        return
-    fifo = policy == Scheduling.FIFO
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO if fifo else os.SCHED_BATCH,
-                              os.sched_param(FIFO_PRIORITY if fifo else 0))
-    except (AttributeError, OSError) as exc:
-        raise UserError(f"cannot select SCHED_{policy.value.upper()}: {exc}") from None
-
-
-FIFO_PRIORITY = 10   # above every normal task, below the kernel's threaded interrupts (50)
-
-
-def thread_scheduling(policy: str):
-    """`set_scheduling` for the calling thread alone (Linux schedules threads: the process's
-    other threads keep theirs); returns the function that restores the thread's policy."""
-    old = os.sched_getscheduler(0), os.sched_getparam(0)
-    set_scheduling(policy)
-
-    def restore() -> None:
-        try:
-            os.sched_setscheduler(0, *old)
-        except OSError:
-            pass
-    return restore

@@ -12,26 +12,37 @@ from can_bridge.settings import Sensing, Timing
 
 
 class MissReason(IntEnum):
-    """Why a real-time step missed its deadline (stored as uint8 in RunRecord.miss_reason)."""
+    """Why a real-time step missed its deadline (stored as uint8 in RunRecord.miss_reason),
+    and whose lateness it was: the device's (NO_ANSWER, ANSWER_LATE: judged by when its
+    frames reached the bus) or the controller's own (the rest)."""
     NONE = 0
-    NO_ANSWER = 1          # no complete answer by the deadline
-    ANSWER_LATE = 2        # answer complete after the deadline
-    POLICY_LATE = 3        # policy returned after the deadline
-    SEND_LATE = 4          # setpoints sent after the deadline
+    NO_ANSWER = 1          # device: frames of the answer missing at the deadline
+    ANSWER_LATE = 2        # device: the answer's last frame reached the bus after the deadline
+    POLICY_LATE = 3        # controller: policy returned after the deadline
+    SEND_LATE = 4          # controller: setpoints sent after the deadline
     NO_TRUTH = 5           # bench truth missing at the deadline
+    SYNC_LATE = 6          # controller: its SYNC left after the step's deadline (it was behind)
+    READ_LATE = 7          # controller: the answer was on the bus in time, read after the deadline
 
     @property
     def text(self) -> str:
         return _MISS_TEXT[self]
 
+    @property
+    def device(self) -> bool:
+        """The device's lateness, not the controller's."""
+        return self in (MissReason.NO_ANSWER, MissReason.ANSWER_LATE, MissReason.NO_TRUTH)
+
 
 _MISS_TEXT = {
     MissReason.NONE: "",
     MissReason.NO_ANSWER: "no complete answer by the deadline",
-    MissReason.ANSWER_LATE: "answer complete after the deadline",
+    MissReason.ANSWER_LATE: "the answer reached the bus after the deadline",
     MissReason.POLICY_LATE: "policy returned after the deadline",
     MissReason.SEND_LATE: "setpoints sent after the deadline",
     MissReason.NO_TRUTH: "bench truth missing at the deadline",
+    MissReason.SYNC_LATE: "SYNC left after the deadline (the controller was behind)",
+    MissReason.READ_LATE: "the answer was in time but read after the deadline",
 }
 
 
@@ -57,7 +68,8 @@ class RunRecord:
     u: np.ndarray              # (n, 3) sent: clamped to the box and quantised [N m]
     clamped: np.ndarray        # (n, 3) bool
     t_sync: np.ndarray         # (n+1,) SYNC j sent
-    t_meas: np.ndarray         # (n+1,) answer to SYNC j complete (NaN: never)
+    t_meas: np.ndarray         # (n+1,) answer to SYNC j complete, as the loop saw it (NaN: never)
+    t_answer: np.ndarray       # (n+1,) its last frame reached the bus (NaN: unknown, never)
     t_sent: np.ndarray         # (n,) setpoints of step j sent (NaN: not sent)
     compute: np.ndarray        # (n,) answer complete -> setpoints ready: judge, estimate, policy [s]
     policy: np.ndarray         # (n,) the policy call alone [s]
@@ -75,6 +87,10 @@ class RunRecord:
     steps_done: int = 0        # setpoints computed and sent (late ones included)
     t0: float = math.nan       # scheduled time of SYNC 0 (realtime; lockstep: when it left)
     sync: str = "loop"         # who sent SYNC: the loop, or the kernel (realtime on SocketCAN)
+    stopped_at: int = -1       # the step at which `until` ended the run early (homing), or -1
+    start_error: str = ""      # why the measured start was refused (start_check), if it was
+    pause_s: float = 0.0       # the longest pause the loop saw of its own clock [s]
+    pause_at: int = -1         # ... in this step
 
     @classmethod
     def allocate(cls, n: int, period: float, timing: str, sensing: str, estimator: str):
@@ -90,7 +106,8 @@ class RunRecord:
                    truth_x=np.full((m, 6), nan) if sensing == Sensing.IDEAL else None,
                    u_policy=np.full((n, 3), nan), u=np.full((n, 3), nan),
                    clamped=np.zeros((n, 3), dtype=bool),
-                   t_sync=np.full(m, nan), t_meas=np.full(m, nan), t_sent=np.full(n, nan),
+                   t_sync=np.full(m, nan), t_meas=np.full(m, nan), t_answer=np.full(m, nan),
+                   t_sent=np.full(n, nan),
                    compute=np.full(n, nan), policy=np.full(n, nan), slack=np.full(n, nan),
                    miss=np.zeros(n, dtype=bool), miss_reason=np.zeros(n, dtype=np.uint8),
                    measured=np.zeros(m, dtype=bool))
@@ -125,6 +142,12 @@ class RunRecord:
             out["sync_period_error_us"]["max"] = float(pe.max() * 1e6)
         if len(comp):
             out["compute_us_p50"] = float(np.median(comp) * 1e6)
+        lat = (self.t_answer - self.t_sync)[np.isfinite(self.t_answer)]
+        if len(lat):
+            out["answer_latency_us"] = {k: float(np.percentile(lat, p) * 1e6)
+                                        for k, p in (("p50", 50), ("p99", 99), ("max", 100))}
+        if self.pause_s > 0:
+            out["longest_pause_ms"] = self.pause_s * 1e3
         wall = self.t_sync[np.isfinite(self.t_sync)]
         if len(wall) > 1:
             out["steps_per_s"] = float((len(wall) - 1) / (wall[-1] - wall[0]))

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Optional
 import numpy as np
 
 from can_bridge.bus import FrameHook, parse_spec
-from can_bridge.settings import PlantSettings, Scheduling, SetpointTiming, Timing, WireSettings
+from can_bridge.settings import PlantSettings, Scheduling, SetpointTiming, WireSettings
 from plants.errors import UserError
 from plants.params import X0
 
@@ -35,7 +35,7 @@ if TYPE_CHECKING:
     from can_bridge.controller_node import ControllerNode
     from can_bridge.plant_node import PlantNode
     from can_bridge.faults import RigFaults
-    from can_bridge.truth import TruthListener, TruthRecorder
+    from can_bridge.truth import TruthRecorder, TruthTap
 
 
 class NullPlant:
@@ -107,8 +107,8 @@ class PlantProcess:
                          setpoint_timing=self.setpoint_timing, sync_timeout=self.sync_timeout,
                          sync_loss_cycles=self.sync_loss_cycles, rpdo_timeout=self.rpdo_timeout,
                          truth_stream=self.truth_stream,
-                         encoder_noise=p.encoder_noise, seed=p.seed, on_step=on_step,
-                         on_frame=on_frame)
+                         encoder_noise=p.encoder_noise, seed=p.seed, reset=p.reset,
+                         answer_order=p.answer_order, on_step=on_step, on_frame=on_frame)
         if self.encoder_fault_at is not None:
             k0 = self.encoder_fault_at
 
@@ -185,7 +185,7 @@ class RigSpec:
                             setpoint_timing=w.setpoint_timing,
                             x0=tuple(self.x0), truth_stream=truth_stream,
                             null_plant=self.null_plant,
-                            sched=w.sched if self.sched is None else self.sched,
+                            sched=self.plant.sched if self.sched is None else self.sched,
                             faults=tuple(f.as_dict() for f in self.faults) if plant_side else (),
                             first_trial=self.first_trial, fault_log=fault_log,
                             **{**watchdogs, **self.plant_options})
@@ -197,7 +197,7 @@ class Rig:
     ctl: Optional[ControllerNode]
     plant: Optional[PlantNode] = None           # the stand-in, in this process
     proc: Optional[subprocess.Popen] = None     # the stand-in, in a child process
-    truth: Optional[TruthRecorder | TruthListener] = None   # None: no ground truth
+    truth: Optional[TruthRecorder | TruthTap] = None   # None: no ground truth
     faults: Optional[RigFaults] = None          # injection records, host faults; None: no faults
 
     def close(self) -> None:
@@ -237,8 +237,9 @@ def open_rig(spec: RigSpec, on_frame: Optional[FrameHook] = None) -> Rig:
             rig.faults, fault_log = rig_faults(spec, bus.is_virtual)
         if bus.is_virtual:
             # lockstep: the stand-in answers in the controller's thread (no hand-over per step)
-            rig.plant = spec.plant_process(bus.text, truth_stream=False).node().start(
-                in_sender=w.timing == Timing.LOCKSTEP)
+            # the stand-in answers in the controller's thread: no hand-over per step (lockstep),
+            # no thread that must wake in time (real time; an idle CPU wakes late)
+            rig.plant = spec.plant_process(bus.text, truth_stream=False).node().start(in_sender=True)
             if rig.faults is not None:
                 rig.faults.layer = rig.plant.faults
             if spec.truth:
@@ -247,7 +248,7 @@ def open_rig(spec: RigSpec, on_frame: Optional[FrameHook] = None) -> Rig:
         elif w.start_plant:
             rig.proc = start_plant_process(spec.plant_process(bus.text, truth_stream=spec.truth,
                                                               fault_log=fault_log))
-        options = dict(period=spec.period, timing=w.timing, sensing=w.sensing,
+        options = dict(period=spec.period, timing=w.effective_timing, sensing=w.sensing,
                        estimator=w.estimator, bandwidth=w.bandwidth,
                        measure_timeout=w.measure_timeout, heartbeat_ms=w.heartbeat_ms,
                        heartbeat_timeout_ms=w.heartbeat_timeout_ms,
@@ -255,7 +256,11 @@ def open_rig(spec: RigSpec, on_frame: Optional[FrameHook] = None) -> Rig:
                        enable_timeout=w.enable_timeout, max_missed=w.max_missed, spin=w.spin,
                        rpdo_timeout=w.rpdo_timeout, sync=w.sync, sync_trim=w.sync_trim,
                        rx=w.rx, rcvbuf=w.rcvbuf, sched=w.sched if spec.sched is None else spec.sched,
+                       busy_wait=w.busy_wait, answer_reserve=w.answer_reserve,
                        on_frame=on_frame)
+        if rig.proc is not None and spec.truth:   # truth from the plant's frames, as tapped
+            from can_bridge.truth import TruthTap
+            rig.truth = on_frame = TruthTap(on_frame)
         rig.ctl = ControllerNode(bus, **{**options, **spec.controller})
         try:
             bench = spec.bench if spec.bench is not None else (None if w.start_plant else False)
@@ -269,9 +274,8 @@ def open_rig(spec: RigSpec, on_frame: Optional[FrameHook] = None) -> Rig:
         if rig.ctl.has_bench:
             rig.ctl.configure_bench(setpoint_timing=w.setpoint_timing,
                                     truth_stream=True if (rig.proc and spec.truth) else None)
-            if rig.proc is not None and spec.truth:
-                from can_bridge.truth import TruthListener
-                rig.truth = TruthListener(bus.text)
+        elif rig.proc is not None:
+            rig.truth = None      # no bench, no truth frames
     except BaseException:
         rig.close()
         raise

@@ -16,6 +16,14 @@ class Timing(StrEnum):
     REALTIME = "realtime"
 
 
+class TimingSetting(StrEnum):
+    """[wire] timing: auto is real time for a device the harness did not start (a robot
+    moves in continuous time) and lockstep for its own stand-in (deterministic, fast)."""
+    AUTO = "auto"
+    LOCKSTEP = "lockstep"
+    REALTIME = "realtime"
+
+
 class Sensing(StrEnum):
     """Where the controller's state comes from: 12-bit encoders, or the bench's exact state."""
     ENCODERS = "encoders"
@@ -36,10 +44,11 @@ class EstimatorName(StrEnum):
 
 
 class Scheduling(StrEnum):
-    """Process scheduling policy (can_bridge.ports.set_scheduling)."""
+    """Process scheduling policy (can_bridge.host.set_scheduling)."""
     DEFAULT = "default"
     BATCH = "batch"
     FIFO = "fifo"
+    AUTO = "auto"       # SCHED_FIFO where permitted, else the default (a stand-in plant)
 
 
 class SyncSource(StrEnum):
@@ -50,10 +59,20 @@ class SyncSource(StrEnum):
     LOOP = "loop"
 
 
+class AnswerOrder(StrEnum):
+    """The order in which the stand-in's devices answer a SYNC on the wire: by CAN id, as
+    on a real bus where they lose arbitration to lower ids (the drives' TPDOs first), the
+    encoders first, or interleaved. The controller accepts any."""
+    ARBITRATION = "arbitration"
+    ENCODERS_FIRST = "encoders-first"
+    INTERLEAVED = "interleaved"
+
+
 class RxPath(StrEnum):
-    """The controller's hot receive with the kernel's SYNC: in the loop, or a thread of its own."""
+    """The controller's hot receive: in the loop's thread (a receiver thread of its own was
+    measured slower in the UML guest, and the kernel's SYNC now reads one wire-ordered
+    stream that a second reader would split)."""
     INLINE = "inline"
-    THREAD = "thread"
 
 
 # ---- the [wire] and [plant] sections: what a rig is made of -------------------------------
@@ -64,7 +83,7 @@ class WireSettings(Settings):
     """How the controller talks to the arm (the [wire] section)."""
 
     bus: str = text("virtual", nonempty="a bus spec such as virtual or socketcan:vcan0")
-    timing: Timing = choice(Timing.LOCKSTEP)
+    timing: TimingSetting = choice(TimingSetting.AUTO)
     setpoint_timing: SetpointTiming = choice(SetpointTiming.IDEAL)
     sensing: Sensing = choice(Sensing.ENCODERS)
     estimator: EstimatorName = choice(EstimatorName.ALPHA_BETA)
@@ -79,10 +98,14 @@ class WireSettings(Settings):
     sync: SyncSource = choice(SyncSource.AUTO)
     sync_trim: float = number(0.0, nonneg=True)    # s off the kernel's SYNC interval (its timer re-arms late)
     rx: RxPath = choice(RxPath.INLINE)
-    sched: Scheduling = choice(Scheduling.DEFAULT)  # the loop's thread during a run, the stand-in's process
+    sched: Scheduling = choice(Scheduling.DEFAULT)  # the loop's thread during a run ([plant] sched: the stand-in's)
     rcvbuf: int = number(1 << 20, positive=True, integer=True)   # bytes: the controller's hot sockets
     spin: float = number(2e-4, nonneg=True)        # s the loop's own SYNC producer spins before a
                                                    # SYNC; with the kernel's: > 0 polls for it
+    busy_wait: bool = flag(True)       # real time: poll, never sleep (an idle CPU wakes late)
+    answer_reserve: float = number(2.5e-4, nonneg=True)   # s before the deadline kept for the
+                                                   # policy and the send: missing frames are not
+                                                   # waited for beyond it (real time)
     max_missed: int = number(20, positive=True, integer=True)    # consecutive misses that abort a run
     # the controller's other timeouts
     sdo_timeout: float = number(0.5, positive=True)        # s for one SDO answer
@@ -92,6 +115,21 @@ class WireSettings(Settings):
     rpdo_timeout: int = number(10, positive=True, integer=True)      # SYNCs without a setpoint -> Fault
     sync_loss_cycles: int = number(8, positive=True, integer=True)   # cycles 0x1006 without SYNC -> Fault
     sync_timeout: float = number(1.0, positive=True)       # s without SYNC -> Fault when 0x1006 = 0 (lockstep)
+
+    @property
+    def effective_timing(self) -> Timing:
+        """The timing a run uses: `timing`, with auto resolved (see TimingSetting)."""
+        if self.timing == TimingSetting.AUTO:
+            return Timing.LOCKSTEP if self.start_plant else Timing.REALTIME
+        return Timing(self.timing.value)
+
+    def warning(self) -> str:
+        """A one-line warning for a combination that works but is rarely what is meant."""
+        if self.timing == TimingSetting.LOCKSTEP and not self.start_plant:
+            return ("timing = lockstep with a device the harness did not start (--no-plant): "
+                    "SYNC then comes as fast as the loop runs, not at the control period; "
+                    "right only for a simulator that steps on SYNC (a robot needs realtime)")
+        return ""
 
     def check(self) -> None:
         if not self.heartbeat_ms < self.heartbeat_timeout_ms <= 0xFFFF:
@@ -107,6 +145,11 @@ class PlantSettings(Settings):
     params: dict = table(check_arm_overrides)
     encoder_noise: float = number(0.0, nonneg=True)
     seed: int = number(0, nonneg=True, integer=True)
+    reset: bool = flag(True)      # false: the bench refuses to reset the arm, as a robot
+                                  # does (the controller homes it before every trial)
+    answer_order: AnswerOrder = choice(AnswerOrder.ARBITRATION)   # of the answer to SYNC
+    sched: Scheduling = choice(Scheduling.AUTO)   # its process (a child): auto = SCHED_FIFO
+                                                  # where permitted, as a device answers at once
 
     def check(self) -> None:
         if self.fmu and not Path(self.fmu).is_file():

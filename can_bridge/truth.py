@@ -1,21 +1,20 @@
 """Ground truth beside a run: never part of what the controller decodes.
 
 `TruthRecorder` takes the FMU's exact state from an in-process PlantNode's step callback;
-`TruthListener` takes it from the bench truth frames (float32) of a plant in another
-process, on its own bus endpoint.
+`TruthTap` takes it from the bench truth frames (float32) of a plant in another process, as
+the controller's frame tap sees them.
 """
 from __future__ import annotations
 
 import math
+from array import array
 from typing import Optional
 import threading
 import time
 
 import numpy as np
 
-from can_bridge import bus as canbus
 from can_bridge import codec
-from can_bridge.ports import make_port
 
 
 class TruthRecorder:
@@ -38,53 +37,73 @@ class TruthRecorder:
             pass
 
 
-class TruthListener:
-    """Ground truth of a plant in another process: listens to SYNC and the bench truth
-    frames (float32) on its own bus endpoint, in a thread that drains promptly. Turn the
-    stream on with `ControllerNode.configure_bench(truth_stream=True)`."""
+class TruthTap:
+    """Ground truth of a plant in another process, from the bench truth frames (float32) as
+    the controller's frame tap sees them: no socket or thread of its own (a thread that
+    wakes for every SYNC and truth frame costs the loop its timing). It wraps the tap
+    (`inner`, or none) and passes every frame on; turn the stream on with
+    `ControllerNode.configure_bench(truth_stream=True)`."""
 
-    def __init__(self, bus: str) -> None:
-        self._bus = canbus.open_bus(bus, (codec.SYNC_ID,) + codec.TRUTH_IDS, rcvbuf=1 << 22)
-        self.port = make_port(self._bus)
-        self._counters: list[int] = []
-        self._x: list[list[float]] = []
-        self._stop = threading.Event()
+    def __init__(self, inner=None) -> None:
+        self.inner = inner
+        self._raw = getattr(inner, "raw", None)
+        # arrays of machine numbers: a trial's truth grows a few hundred kB, not a list of
+        # lists (allocation and page faults on the hot path)
+        self._counters = array("q")
+        self._x = array("d")
+        self._cur: Optional[list[float]] = None
+        self._got = 0
+        self._counter = 0
         self._lock = threading.Lock()
-        self._thread = threading.Thread(target=self._loop, name="truth-listener", daemon=True)
-        self._thread.start()
+        self._index = {fid: i for i, fid in enumerate(codec.TRUTH_IDS)}
+        self._encoders = frozenset(codec.ENCODER_IDS)
 
-    def _loop(self) -> None:
-        cur: Optional[list[float]] = None
-        counter = 0
-        got = 0
-        while not self._stop.is_set():
-            r = self.port.recv(0.05)
-            if r is None:
-                continue
-            fid, data = r
-            if fid == codec.SYNC_ID and len(data) == 1:
-                counter, cur, got = data[0], [math.nan] * 6, 0
-            elif fid in codec.TRUTH_IDS and len(data) == 8 and cur is not None:
-                i = codec.TRUTH_IDS.index(fid)
-                cur[i], cur[3 + i] = codec.decode_truth(data)
-                got |= 1 << i
-                if got == 7:
-                    with self._lock:
-                        self._counters.append(counter)
-                        self._x.append(cur)
-                    cur = None
+    def _see(self, direction: str, fid: int, data: bytes) -> None:
+        # a sample belongs to the SYNC its answer's encoder frames name (a late answer comes
+        # after the next SYNC on the wire): the truth frames follow them in the answer
+        if fid in self._encoders:
+            if len(data) == 4 and (self._cur is None or data[3] != self._counter):
+                self._counter, self._cur, self._got = data[3], [math.nan] * 6, 0
+            return
+        i = self._index.get(fid)
+        if i is None or self._cur is None or len(data) != 8:
+            return
+        cur = self._cur
+        cur[i], cur[3 + i] = codec.decode_truth(data)
+        self._got |= 1 << i
+        if self._got == 7:
+            with self._lock:
+                self._counters.append(self._counter)
+                self._x.extend(cur)
+            self._cur = None
 
-    def take(self, settle: float = 0.05) -> dict[str, np.ndarray]:
-        time.sleep(settle)   # the last frames may still be in flight
+    def raw(self, direction: str, arb_id: int, data: bytes, t: Optional[float] = None) -> None:
+        self._see(direction, arb_id, data)
+        if self._raw is not None:
+            self._raw(direction, arb_id, data, t)
+        elif self.inner is not None:
+            self.inner(_message(direction, arb_id, data, t), direction)
+
+    def __call__(self, msg, direction: str) -> None:
+        if not (msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame):
+            self._see(direction, msg.arbitration_id, bytes(msg.data))
+        if self.inner is not None:
+            self.inner(msg, direction)
+
+    def take(self) -> dict[str, np.ndarray]:
         with self._lock:
-            c, x = self._counters, self._x
-            self._counters, self._x = [], []
+            c, x = np.frombuffer(self._counters, np.int64).copy(), np.frombuffer(self._x).copy()
+            del self._counters[:], self._x[:]
         return _truth_arrays(c, x, None, None)
 
     def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=1.0)
-        self._bus.shutdown()
+        pass
+
+
+def _message(direction: str, arb_id: int, data: bytes, t: Optional[float]):
+    import can
+    return can.Message(timestamp=t or time.time(), arbitration_id=arb_id, data=data,
+                       is_extended_id=False, is_rx=direction == "rx")
 
 
 def _truth_arrays(counters, xs, ks, taus) -> dict[str, np.ndarray]:

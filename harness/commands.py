@@ -12,7 +12,7 @@ import json
 import sys
 from pathlib import Path
 
-from can_bridge.settings import Sensing, Timing
+from can_bridge.settings import Sensing, TimingSetting
 from controller.method import Hessian, MethodName
 from harness.config import load_config, parse_sets
 from plants.errors import UserError
@@ -84,7 +84,9 @@ def _add_run_options(p) -> None:
                    help="override one field, e.g. --set task.T=1.0 (repeatable)")
     p.add_argument("--method", choices=choices(MethodName), help="controller (default hiloc)")
     p.add_argument("--bus", help="virtual (default), socketcan:vcan0, or any python-can INTERFACE:CHANNEL")
-    p.add_argument("--timing", choices=choices(Timing), help="SYNC timing (default lockstep)")
+    p.add_argument("--timing", choices=choices(TimingSetting),
+                   help="SYNC timing (default auto: lockstep with the stand-in the harness starts, "
+                        "realtime with --no-plant)")
     p.add_argument("--sensing", choices=choices(Sensing), help="state from 12-bit encoders or bench truth")
     p.add_argument("--trials", type=int, help="trial budget")
     p.add_argument("--param", action="append", metavar="NAME=VALUE", help="plant (FMU) parameter override")
@@ -107,6 +109,14 @@ def register(sub) -> None:
                      help="inject a fault: kind:target,key=value,... e.g. drop:rpdo1,p=0.01,trials=1- "
                           "(repeatable; kinds and keys: docs/testing.md)")
     run.set_defaults(func=_run)
+
+    home = sub.add_parser("home", help="move the arm to x0 and check it (what precedes every trial "
+                                       "on a robot)",
+                          description="Home the arm alone: over the wire, in the rig's timing, "
+                                      "with the [homing] settings and the [model] (a learned "
+                                      "params_file included); even on a bench that could reset it.")
+    _add_run_options(home)
+    home.set_defaults(func=_home)
 
     cfg = sub.add_parser("config", help="show the effective configuration")
     csub = cfg.add_subparsers(dest="config_command", metavar="ACTION")
@@ -216,6 +226,26 @@ def _run(args):
           + (f", stopped: {res.reason}" if res.reason else ""))
     print(f"log: {res.path}   (hil analyze {res.path} --plot DIR)")
     return 130 if res.interrupted else 0
+
+
+def _home(args):
+    from can_bridge.rig import open_rig
+    from harness.homing import home, start_check
+
+    cfg = load_config(args)
+    if cfg.wire.warning():
+        print(f"hil: warning: {cfg.wire.warning()}", file=sys.stderr)
+    problem, model = cfg.make_problem(), cfg.make_model()
+    with open_rig(cfg.rig_spec(truth=False)) as rig:
+        print(f"homing on {cfg.wire.bus} ({cfg.wire.effective_timing}) ...", flush=True)
+        report = home(rig.ctl, problem.x0, model, cfg.homing, problem.dt)
+        # the check a trial would make, on a fresh measurement
+        rec = rig.ctl.run(lambda j, x: [0.0, 0.0, 0.0], 0, x0_hint=problem.x0,
+                          start_check=start_check(problem.x0, cfg.homing))
+    if rec.aborted:
+        raise UserError(f"homing: {rec.abort_reason}")
+    print(report.text() + "; the start check passes")
+    return 0
 
 
 def _config_show(args):

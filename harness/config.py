@@ -10,6 +10,7 @@ and checks live there, once:
     [wire]     can_bridge.settings.WireSettings   bus, timing, sensing, estimator, ...
     [method]   MethodSettings (below)             which method; HIL-OC's settings with the
                                                   arm's tuned defaults; RTI and Algorithm 1
+    [homing]   controller.homing.HomingSettings   how a trial's start at x0 is reached
     [output]   OutputSettings (below)             where the log goes
 
 Every error names the field and what was expected, in one line (plants.errors.UserError).
@@ -22,6 +23,7 @@ import tomllib
 
 from can_bridge.settings import PlantSettings, WireSettings
 from controller.hiloc import AlphaPolicy, HILOCSettings
+from controller.homing import HomingSettings
 from controller.method import MethodName
 from controller.problem import ArmTask, ModelSettings
 from plants.errors import UserError
@@ -61,7 +63,7 @@ class OutputSettings(Settings):
 
 SECTIONS: dict[str, type[Settings]] = {"task": ArmTask, "model": ModelSettings, "plant": PlantSettings,
                                        "wire": WireSettings, "method": MethodSettings,
-                                       "output": OutputSettings}
+                                       "homing": HomingSettings, "output": OutputSettings}
 
 
 @dataclass(frozen=True)
@@ -71,6 +73,7 @@ class Config:
     plant: PlantSettings = field(default_factory=PlantSettings)
     wire: WireSettings = field(default_factory=WireSettings)
     method: MethodSettings = field(default_factory=MethodSettings)
+    homing: HomingSettings = field(default_factory=HomingSettings)
     output: OutputSettings = field(default_factory=OutputSettings)
     faults: tuple = ()     # [[faults]]: can_bridge.faults.FaultSpec, injected by the rig
 

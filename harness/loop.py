@@ -7,10 +7,11 @@
 from __future__ import annotations
 
 import json
+import sys
 import time
 
 from can_bridge.cli import add_plant_options, floats, plant_settings
-from can_bridge.settings import EstimatorName, Sensing, Timing, WireSettings
+from can_bridge.settings import EstimatorName, Sensing, Timing, TimingSetting, WireSettings
 from plants.errors import UserError
 from plants.fields import choices
 
@@ -23,7 +24,9 @@ def register(subparsers) -> None:
                    help="virtual (default, one process) or a real bus spec, e.g. socketcan:vcan0")
     p.add_argument("--no-plant", action="store_true",
                    help="do not start a plant: one is already on the bus (hil plant)")
-    p.add_argument("--timing", choices=choices(Timing), default=Timing.LOCKSTEP.value)
+    p.add_argument("--timing", choices=choices(TimingSetting), default=TimingSetting.AUTO.value,
+                   help="auto (default): lockstep with the plant this command starts, realtime "
+                        "with --no-plant")
     p.add_argument("--period", type=float, default=1e-3, help="control period [s] (default 1e-3)")
     p.add_argument("--duration", type=float, default=4.0, help="run length [s] (default 4)")
     p.add_argument("--t-step", type=float, default=0.5, help="time of the step in q [s]")
@@ -37,14 +40,15 @@ def register(subparsers) -> None:
 
 
 def cmd_loop(args) -> int:
-    from can_bridge.ports import set_scheduling
+    from can_bridge.host import set_scheduling
     from can_bridge.rig import RigSpec, open_rig
     from controller.pd import SETTLE_TOL, PDStep, settled
     from plants.params import Q0, X0
 
     if not (args.period > 0):
         raise UserError(f"--period {args.period!r}: expected > 0 seconds")
-    set_scheduling(args.sched)
+    if args.sched in ("batch", "fifo"):   # asked for: this process too (auto: the plant's only)
+        set_scheduling(args.sched)
     step = floats(args.step, 3, "--step")
     n = int(round(args.duration / args.period))
     if n < 1:
@@ -52,8 +56,10 @@ def cmd_loop(args) -> int:
     wire = WireSettings(bus=args.bus, timing=args.timing, setpoint_timing=args.setpoint_timing,
                         sensing=args.sensing, estimator=args.estimator, bandwidth=args.bandwidth,
                         start_plant=not args.no_plant)
-    spec = RigSpec(wire=wire, plant=plant_settings(args), period=args.period, x0=X0,
-                   sched=args.sched)
+    spec = RigSpec(wire=wire, plant=plant_settings(args), period=args.period, x0=X0)
+    timing = wire.effective_timing
+    if wire.warning():
+        print(f"hil: warning: {wire.warning()}", file=sys.stderr)
     with open_rig(spec) as rig:
         ctl = rig.ctl
         if ctl.has_bench:
@@ -71,10 +77,10 @@ def cmd_loop(args) -> int:
     if args.json:
         print(json.dumps(s, indent=2, default=str))
     else:
-        print(f"hil loop: {args.bus}, {args.timing}, {n} steps of {args.period * 1e3:g} ms "
+        print(f"hil loop: {args.bus}, {timing}, {n} steps of {args.period * 1e3:g} ms "
               f"in {wall:.2f} s ({n / wall:.0f} steps/s)")
         print(f"  frames tx {s['frames_tx']}  rx {s['frames_rx']}")
-        if args.timing == Timing.REALTIME:
+        if timing == Timing.REALTIME:
             pe = s.get("sync_period_error_us", {})
             print(f"  deadline misses {s['misses']}; SYNC period error p50 {pe.get('p50', 0):.0f} us, "
                   f"p99 {pe.get('p99', 0):.0f} us, max {pe.get('max', 0):.0f} us")

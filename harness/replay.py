@@ -171,7 +171,7 @@ def replay(log_path: str | Path, trial: Optional[int] = None,
     method, problem = rebuild(config, log, k)
     policy = method.next_policy()
     result = ReplayResult(Path(log_path), k, 0, False)
-    if config.wire.timing != "lockstep":
+    if config.wire.effective_timing != "lockstep":
         result.notes.append("a real-time trial: its deadline misses depend on timing and are not "
                             "replayed; setpoints after a miss may differ")
     # the sweep's inputs: the reference the policy's updates are measured against
@@ -193,9 +193,14 @@ def replay(log_path: str | Path, trial: Optional[int] = None,
     spec = RigSpec(wire=WireSettings(**wire), plant=config.plant, period=config.task.dt,
                    x0=tuple(problem.x0), null_plant=True)
     sent: list[tuple] = []
+    syncs = [0]
 
-    def tap(msg, direction):
-        if direction == "tx" and msg.arbitration_id in codec.DRIVE_RPDO_IDS:
+    def tap(msg, direction):   # setpoints after the first SYNC, as in the log (_trial_frames)
+        if direction != "tx":
+            return
+        if msg.arbitration_id == codec.SYNC_ID:
+            syncs[0] += 1
+        elif msg.arbitration_id in codec.DRIVE_RPDO_IDS and syncs[0]:
             sent.append((msg.arbitration_id, bytes(msg.data)))
 
     with open_rig(spec) as rig:

@@ -23,6 +23,7 @@ import hashlib
 import json
 import os
 import signal
+import sys
 import time
 from pathlib import Path
 
@@ -30,6 +31,8 @@ import numpy as np
 
 from controller.method import LearningMethod, Method, MethodName, TimedPolicy
 from harness.config import Config, from_dict
+from controller.homing import HomingError
+from harness.homing import prepare_start, start_check
 from harness.mcap_log import McapLog, stamp
 from harness.trial import FrameBuffer, run_trial
 from plants.errors import UserError
@@ -158,7 +161,7 @@ class Session:
     def run(self) -> SessionResult:
         cfg = self.config
         problem = cfg.make_problem()
-        model = cfg.make_model()
+        model = self._model = cfg.make_model()
         path = self.path or self._default_path()
         if path.exists() and not self.overwrite:
             raise UserError(f"log {path} exists; use --overwrite to replace it")
@@ -183,6 +186,8 @@ class Session:
 
         if threading_main():
             signal.signal(signal.SIGTERM, on_term)
+        if cfg.wire.warning():
+            print(f"hil: warning: {cfg.wire.warning()}", file=sys.stderr, flush=True)
         rig = log = None
         discard = False
         self._started = False
@@ -196,6 +201,8 @@ class Session:
             if self.replay:   # resume: fault windows count trials from the log's first
                 spec = dataclasses.replace(spec, first_trial=len(self.replay))
             rig = open_rig(spec, on_frame=frames)
+            from can_bridge.host import freeze_heap
+            freeze_heap()     # the set-up's objects: never scanned again (see can_bridge.host)
             log = McapLog(path, cfg.to_toml(), {"method": cfg.method.name, "bus": cfg.wire.bus,
                                                  "resumed_from": self.resumed_from or "",
                                                  "started": time.strftime("%Y-%m-%dT%H:%M:%S")}, md)
@@ -212,7 +219,7 @@ class Session:
                 log.put("/session/event", now, {"timestamp": stamp(now), "kind": "resume",
                                                 "text": f"replayed {len(self.replay)} trials from {self.resumed_from}"})
                 log.flush()
-            self.out(f"session {path} ({cfg.method.name}, {cfg.wire.bus}, {cfg.wire.timing}, "
+            self.out(f"session {path} ({cfg.method.name}, {cfg.wire.bus}, {cfg.wire.effective_timing}, "
                      f"{problem.N} steps of {problem.dt * 1e3:g} ms)")
             while not method.done:
                 self._one_trial(method, rig, frames, problem, log)
@@ -274,7 +281,22 @@ class Session:
         self._started = True
         if rig.faults is not None:   # host faults (policy overruns) wrap the policy, not the controller
             policy = rig.faults.wrap_policy(policy, trial_index)
-        data = run_trial(rig, frames, policy, problem)
+        try:   # the arm at x0: a bench reset, or homing over the wire (harness.homing)
+            start = prepare_start(rig, problem.x0, getattr(method, "model", None) or self._model,
+                                  self.config.homing, problem.dt)
+        except HomingError as exc:
+            now = time.time_ns()
+            log.put("/session/event", now, {"timestamp": stamp(now), "kind": "homing",
+                                            "text": f"trial {trial_index}: {exc}"})
+            log.put_frames(trial_index, frames.take())
+            raise SessionAborted(f"trial {trial_index}: {exc}") from None
+        self._start = start
+        if start.how == "home":
+            now = time.time_ns()
+            log.put("/session/event", now, {"timestamp": stamp(now), "kind": "homing",
+                                            "text": f"trial {trial_index}: {start.text()}"})
+        data = run_trial(rig, frames, policy, problem,
+                         start_check=start_check(problem.x0, self.config.homing))
         self._injected = rig.faults.take() if rig.faults is not None else []
         rec = data.record
         if rec.aborted:
@@ -323,7 +345,8 @@ class Session:
                    "policy_p50_us": float(np.median(pol)), "policy_p99_us": float(np.percentile(pol, 99)),
                    **_phase_stats(policy),
                    "frames_tx": dict(rec.frames_tx), "frames_rx": dict(rec.frames_rx),
-                   "done": bool(method.done), "reason": method.reason}
+                   "done": bool(method.done), "reason": method.reason,
+                   **(self._start.summary() if getattr(self, "_start", None) else {})}
         bundle = {"trial": trial, "t0_ns": data.t0_ns, "t0_perf": data.t0_perf, "frames": data.frames,
                   "x": X, "x_ref": x_ref, "u": rec.u_policy, "u_sent": U,
                   "du": policy.updates, "compute": rec.compute, "slack": rec.slack, "policy": rec.policy,

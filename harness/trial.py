@@ -2,14 +2,15 @@
 
 Every frame in both directions goes to an in-memory `FrameBuffer` (the rig's frame tap)
 that the session hands to the log after the trial: a trial's frames are all those since the
-previous one (connect, reset and enable included). `run_trial` resets the plant to x0
-(bench only; on the robot a homing move), runs the SYNC-driven loop with the policy and
-returns the record, the frames and the ground truth.
+previous one (connect, reset or homing, and enable included). `run_trial` runs the
+SYNC-driven loop with the policy from x0 (reached by harness.homing.prepare_start, checked
+at SYNC 0) and returns the record, the frames and the ground truth.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 import collections
+import threading
 import time
 from typing import Any
 
@@ -19,31 +20,57 @@ from harness.log_channels import FRAME_RECORD, pack_frame
 
 
 class FrameBuffer:
-    """on_frame hook: every frame packed (harness.log_channels.FRAME_RECORD) and appended to a
-    deque, in the tapping thread (cheap, and safe from several threads: the hot path,
-    canopen's, the heartbeats'). Every frame is stamped here, on one clock (time.time_ns),
-    whatever stamp the bus gave it: kernel receive times and user-space send times do not
-    mix in one log."""
+    """on_frame hook: every frame packed (harness.log_channels.FRAME_RECORD). One clock per
+    log, time.time()'s: a received frame keeps the time it reached the bus (the kernel's
+    receive stamp on SocketCAN, the sender's on the virtual bus; `can_bridge.node`
+    re-stamps frames of interfaces with clocks of their own), a sent one the time just
+    before it left. No clock is read here per frame (in the UML guest a clock read is a
+    syscall of ~25 us, at ~13 frames a step), and the hot path's frames (`raw`, from the
+    thread that owns the buffer: the loop's) go into a buffer allocated and touched once,
+    kept across trials: a trial's frames cost no allocation and no page fault (a fault is
+    a ~0.1 ms trap in the UML guest). Frames from other threads (canopen's service path, a
+    heartbeat thread) are appended to a deque (atomic); `take` merges both."""
 
-    def __init__(self):
+    RECORD = FRAME_RECORD.size
+
+    def __init__(self, capacity: int = 1 << 16):
         self._records: collections.deque = collections.deque()
         self._pack = FRAME_RECORD.pack
+        self._pack_into = FRAME_RECORD.pack_into
+        self._buf = bytearray(self.RECORD * capacity)
+        self._n = 0
+        self._owner: int | None = None
 
     def __call__(self, msg, direction: str) -> None:
-        self._records.append(pack_frame(time.time_ns(), direction, msg.arbitration_id,
-                                        bool(msg.is_extended_id), bool(msg.is_remote_frame),
-                                        msg.dlc, bytes(msg.data), bool(msg.is_error_frame)))
+        t = msg.timestamp
+        self._records.append(pack_frame(int(t * 1e9) if t else time.time_ns(), direction,
+                                        msg.arbitration_id, bool(msg.is_extended_id),
+                                        bool(msg.is_remote_frame), msg.dlc, bytes(msg.data),
+                                        bool(msg.is_error_frame)))
 
-    def raw(self, direction: str, arb_id: int, data: bytes) -> None:
-        """A standard data frame straight from a port (can_bridge.ports)."""
-        self._records.append(self._pack(time.time_ns(), arb_id, direction == "tx", len(data), data))
+    def raw(self, direction: str, arb_id: int, data: bytes, t: float | None = None) -> None:
+        """A standard data frame straight from a port (can_bridge.ports), `t` its time [s]."""
+        t_ns = int(t * 1e9) if t else time.time_ns()
+        me = threading.get_ident()
+        if self._owner is None:
+            self._owner = me
+        if me != self._owner:
+            self._records.append(self._pack(t_ns, arb_id, direction == "tx", len(data), data))
+            return
+        i = self._n
+        size = self.RECORD
+        if (i + 1) * size > len(self._buf):
+            self._buf.extend(bytes(len(self._buf)))     # rare: doubles, stays for the next trial
+        self._pack_into(self._buf, i * size, t_ns, arb_id, direction == "tx", len(data), data)
+        self._n = i + 1
 
     def take(self) -> bytes:
         """The frames since the last take (FRAME_RECORDs), and forget them: exactly the ones
         counted here, whatever other threads append meanwhile."""
+        n, self._n = self._n, 0
         d = self._records
         pop = d.popleft
-        return b"".join([pop() for _ in range(len(d))])
+        return bytes(self._buf[:n * self.RECORD]) + b"".join([pop() for _ in range(len(d))])
 
 
 @dataclass
@@ -78,14 +105,14 @@ class TrialData:
         return X, U, filled
 
 
-def run_trial(rig, frames: FrameBuffer, policy, problem) -> TrialData:
+def run_trial(rig, frames: FrameBuffer, policy, problem, start_check=None) -> TrialData:
+    """The trial, the arm already at x0 (harness.homing.prepare_start); `start_check`
+    refuses a measured start that is not (harness.homing.start_check)."""
     ctl = rig.ctl
-    if ctl.has_bench:
-        ctl.reset_plant(problem.x0)
     if rig.truth is not None:
-        rig.truth.take()      # drop what came before this trial
+        rig.truth.take()      # drop what came before this trial (a homing run's)
     t0_ns, t0p = time.time_ns(), time.perf_counter()
-    rec = ctl.run(policy, problem.N, x0_hint=problem.x0)
+    rec = ctl.run(policy, problem.N, x0_hint=problem.x0, start_check=start_check)
     wall = time.perf_counter() - t0p
     truth = rig.truth.take() if rig.truth is not None else None
     return TrialData(rec, frames.take(), truth, t0_ns, t0p, wall)

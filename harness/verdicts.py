@@ -369,13 +369,22 @@ def _all_frames_logged(v: LogView, e: Expectation) -> Verdict:
     for k, s in sorted(v.summaries.items()):
         tx, rx = s.get("frames_tx") or {}, s.get("frames_rx") or {}
         c = counts.get(k, [0, 0, 0])
-        if c[0] != tx.get("total", 0):
-            problems.append(f"trial {k}: {c[0]} SYNC/RPDO frames logged, the controller sent {tx.get('total')}")
-        if c[2] != tx.get("sync", 0):
-            problems.append(f"trial {k}: {c[2]} SYNCs logged, the controller sent {tx.get('sync')}")
-        if c[1] < rx.get("total", 0):
+        # heartbeats a run read on the hot path (or the loop sent) are not hot-path frames;
+        # a homing run before the trial is logged with it
+        home = s.get("homing") or {}
+        htx, hrx = home.get("frames_tx") or {}, home.get("frames_rx") or {}
+        tx_total = (tx.get("total", 0) - tx.get("heartbeat", 0)
+                    + htx.get("total", 0) - htx.get("heartbeat", 0))
+        rx_total = (rx.get("total", 0) - rx.get("heartbeat", 0)
+                    + hrx.get("total", 0) - hrx.get("heartbeat", 0))
+        if c[0] != tx_total:
+            problems.append(f"trial {k}: {c[0]} SYNC/RPDO frames logged, the controller sent {tx_total}")
+        if c[2] != tx.get("sync", 0) + htx.get("sync", 0):
+            problems.append(f"trial {k}: {c[2]} SYNCs logged, the controller sent "
+                            f"{tx.get('sync', 0) + htx.get('sync', 0)}")
+        if c[1] < rx_total:
             problems.append(f"trial {k}: {c[1]} hot-path frames received in the log, the controller "
-                            f"counted {rx.get('total')}")
+                            f"counted {rx_total}")
     if not v.summaries:
         problems.append("no trial summary to compare with")
     n = sum(c[0] + c[1] for c in counts.values())

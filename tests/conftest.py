@@ -72,3 +72,25 @@ def wire(virtual_bus):
     finally:
         ctl.close()
         plant.close()
+
+
+def known_device_state(ctl) -> None:
+    """Every drive in Switch on disabled, no fault, before a test uses a shared stand-in
+    (a test that aborts or raises must not leave the next one a drive in Operation enabled
+    or in Fault): fault reset where needed, then Disable voltage, checked by SDO."""
+    from can_bridge import od
+    from can_bridge.cia402 import State, state_from_statusword
+    from can_bridge.cia402_master import controlword
+
+    for n in (1, 2, 3):
+        if state_from_statusword(ctl.sdo_read(n, od.STATUSWORD)) == State.FAULT:
+            ctl.sdo_write(n, od.CONTROLWORD, controlword(0x80))
+    ctl.disable(safe=True)
+    states = [state_from_statusword(ctl.sdo_read(n, od.STATUSWORD)) for n in (1, 2, 3)]
+    assert states == [State.SWITCH_ON_DISABLED] * 3, states
+
+
+@pytest.fixture
+def device_state():
+    """known_device_state, for fixtures that share a stand-in across tests."""
+    return known_device_state

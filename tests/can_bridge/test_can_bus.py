@@ -5,7 +5,8 @@ import can
 import pytest
 
 from can_bridge import bus as canbus
-from can_bridge.ports import VirtualPort, make_port, set_scheduling
+from can_bridge.host import set_scheduling
+from can_bridge.ports import VirtualPort, make_port
 from plants.errors import UserError
 
 
@@ -117,7 +118,7 @@ def test_thread_scheduling_is_the_calling_threads_and_is_restored():
     import os
     import threading
 
-    from can_bridge.ports import thread_scheduling
+    from can_bridge.host import thread_scheduling
 
     seen = {}
 

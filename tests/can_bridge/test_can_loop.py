@@ -42,17 +42,20 @@ def test_closed_loop_4s_at_1khz_exact_frames_and_settles(wire):
     rec = ctl.run(policy, n, x0_hint=X0)
     ctl.on_frame = None
     assert rec.ok, rec.abort_reason
-    # the controller's side: n + 1 SYNCs, 3 n setpoints, then 3 shutdown frames
-    assert rec.frames_tx == {"sync": n + 1, "rpdo": 3 * n, "total": 4 * n + 1 + 3}
+    # the controller's side: 3 opening frames (RPDO1 of each drive before SYNC 0: a drive
+    # holds synchronous RPDO data for the next SYNC), n + 1 SYNCs, 3 n setpoints, then 3
+    # shutdown frames
+    assert rec.frames_tx == {"sync": n + 1, "rpdo": 3 * n + 3, "heartbeat": 0, "held": 0,
+                             "total": 4 * n + 1 + 6}
     assert rec.frames_rx["encoder"] == rec.frames_rx["tpdo"] == 3 * (n + 1)
     for k in ("stale", "bad_id", "bad_length", "error_frames", "invalid_readings",
               "lost_readings"):
         assert rec.frames_rx[k] == 0, k
-    assert rec.frames_rx["total"] == 6 * (n + 1)
+    assert rec.frames_rx["total"] == 6 * (n + 1) + rec.frames_rx["heartbeat"]   # the nodes' 5 Hz
     # the plant's side: every SYNC stepped once (but the first), no setpoint lost
     st = plant.snapshot_stats()
     assert st["sync"] == n + 1 and st["steps"] == n and st["k"] == n
-    assert st["rpdo_per_drive"] == [n + 1] * 3          # n setpoints + the shutdown
+    assert st["rpdo_per_drive"] == [n + 2] * 3          # the opening frame, n setpoints, the shutdown
     assert st["missed_setpoints"] == [0, 0, 0]
     assert st["bad_frames"] == st["faults"] == 0
     assert st["states"] == ["READY_TO_SWITCH_ON"] * 3   # shut down at the end
@@ -208,7 +211,7 @@ def test_bad_encoder_reading_is_never_used(wire, fault, reason):
 
     plant.encoders.hook = hook
     rec = ctl.run(lambda j, x: np.full(3, 0.01), 100, x0_hint=X0)
-    assert rec.aborted and rec.abort_reason == f"SYNC 20: {reason}"
+    assert rec.aborted and rec.abort_reason.startswith(f"SYNC 20: {reason}"), rec.abort_reason
     assert np.isnan(rec.x[20]).all() and rec.measured[19] and not rec.measured[20]
     assert rec.steps_done == 20
     assert _states(plant) == [State.SWITCH_ON_DISABLED] * 3

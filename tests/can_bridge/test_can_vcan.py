@@ -36,12 +36,13 @@ def vcan_plant():
 
 
 @pytest.fixture
-def ctl(vcan_plant):
+def ctl(vcan_plant, device_state):
     from can_bridge.controller_node import ControllerNode
 
     spec, proc = vcan_plant
     with ControllerNode(spec, max_missed=1000) as c:
         c.connect(timeout=60.0)
+        device_state(c)
         c.reset_plant(X0)
         yield c
     assert proc.poll() is None, "the plant process died"
@@ -69,13 +70,13 @@ def test_lockstep_two_processes_matches_the_virtual_bus(ctl, virtual_bus):
     rx0 = bench(ctl, 0x2008)
     rec = ctl.run(policy, n, x0_hint=X0)
     assert rec.ok, rec.abort_reason
-    assert rec.frames_tx["sync"] == n + 1 and rec.frames_tx["rpdo"] == 3 * n
+    assert rec.frames_tx["sync"] == n + 1 and rec.frames_tx["rpdo"] == 3 * n + 3   # + the opening frames
     assert rec.frames_rx["encoder"] == rec.frames_rx["tpdo"] == 3 * (n + 1)
     assert sum(rec.frames_rx[k] for k in ("stale", "bad_id", "bad_length", "error_frames",
                                           "invalid_readings", "lost_readings")) == 0
     # the plant process saw every SYNC and every setpoint, and nothing it does not consume
     assert bench(ctl, 0x2005) == n          # FMU steps since the reset (SYNCs - 1)
-    assert rpdos_received(ctl, rx0, 3 * n + 3) == 3 * n + 3
+    assert rpdos_received(ctl, rx0, 3 * n + 6) == 3 * n + 6   # + the disable
     assert bench(ctl, 0x2006) == 0
     assert bench(ctl, 0x2009) == 0          # kernel filters: no foreign frame reached it
     assert settled(rec.x[:, :3], policy.q1, period=T) is not None
@@ -112,20 +113,17 @@ def test_realtime_two_processes(ctl):
 
 def test_ground_truth_and_ideal_sensing_across_processes(vcan_plant):
     from can_bridge.controller_node import ControllerNode
-    from can_bridge.truth import TruthListener
+    from can_bridge.truth import TruthTap
 
     spec, _ = vcan_plant
-    listener = TruthListener(spec)
-    try:
-        with ControllerNode(spec, sensing="ideal") as c:
-            c.connect(timeout=60.0)
-            c.reset_plant(X0)
-            listener.take(settle=0.0)
-            rec = c.run(PDStep(T, t_step=0.1), 300, x0_hint=X0)
-            c.configure_bench(truth_stream=False)
-        gt = listener.take()
-    finally:
-        listener.close()
+    listener = TruthTap()
+    with ControllerNode(spec, sensing="ideal", on_frame=listener) as c:
+        c.connect(timeout=60.0)
+        c.reset_plant(X0)
+        listener.take()
+        rec = c.run(PDStep(T, t_step=0.1), 300, x0_hint=X0)
+        c.configure_bench(truth_stream=False)
+    gt = listener.take()
     assert rec.ok and rec.frames_rx["truth"] == 3 * 301
     assert gt["x"].shape == (301, 6)
     assert np.array_equal(gt["counter"], [codec.sync_counter(j) for j in range(301)])

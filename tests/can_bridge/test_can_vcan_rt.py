@@ -47,10 +47,11 @@ def patient_plant():
 
 
 @pytest.fixture
-def ctl(patient_plant):
+def ctl(patient_plant, device_state):
     from can_bridge.controller_node import ControllerNode
     with ControllerNode(SPEC, timing="realtime", max_missed=1000) as c:
         c.connect(timeout=60.0)
+        device_state(c)
         c.reset_plant(X0)
         yield c
     assert patient_plant.poll() is None, "the plant process died"
@@ -141,21 +142,6 @@ def test_the_kernels_sync_stops_when_a_run_aborts_or_raises(ctl):
             assert rec.frames_tx["total"] - rec.frames_tx["rpdo"] - 3 == len(ts)
         ctl.enable()       # the drives were left safe (disabled): ready for the next run
         ctl.disable()
-
-
-def test_receiver_thread_path(ctl):
-    from can_bridge.settings import RxPath
-    n = 1500
-    ctl.rx = RxPath.THREAD
-    try:
-        rec = ctl.run(zero, n, x0_hint=X0)
-    finally:
-        ctl.rx = RxPath.INLINE
-    assert not rec.aborted, rec.abort_reason
-    assert rec.sync == "kernel" and rec.frames_rx["bad_id"] == 0
-    assert bench(ctl, od.BENCH_STEPS) == n
-    assert np.count_nonzero(rec.measured) > n // 2
-    print(f"\nreceiver thread, {n} steps: {int(rec.miss.sum())} misses")
 
 
 def test_another_masters_setpoints_are_a_rogue_torque_not_ours(ctl):

@@ -35,9 +35,18 @@ def test_in_sender_delivery_answers_before_the_send_returns(virtual_bus):
         assert {fid for fid, _ in got} == set(codec.ENCODER_IDS + codec.DRIVE_TPDO_IDS)
 
 
-def test_realtime_keeps_the_plant_on_its_own_thread(virtual_bus):
+def test_realtime_on_the_virtual_bus_answers_in_the_senders_thread_too(virtual_bus):
+    """No thread has to wake in time: an idle CPU wakes late (3-4 ms every 512 ms measured
+    on this project's VMs), and in-process there is no device latency to model anyway."""
+    import threading
+    seen = []
     with open_rig(rig_for(virtual_bus, wire={"timing": "realtime"})) as rig:
-        assert not rig.plant._in_sender
+        assert rig.plant._in_sender
+        rig.plant.add_step_callback(lambda step: seen.append(threading.current_thread()))
+        rig.ctl.reset_plant(rig.spec.x0)
+        rec = rig.ctl.run(lambda j, x: np.zeros(3), 20, x0_hint=rig.spec.x0)
+    assert not rec.aborted, rec.abort_reason
+    assert seen and set(seen) == {threading.main_thread()}
 
 
 def test_a_lockstep_loop_that_never_blocks_keeps_the_heartbeats_alive(virtual_bus):

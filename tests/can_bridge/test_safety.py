@@ -195,17 +195,15 @@ def rogue_drive(plant, from_rpdo: int, permille: int = 30000):
     """Drive 1 of the stand-in applies `permille` from its `from_rpdo`-th setpoint on, as if a
     third node had raised max torque 0x6072 and sent its own target (a deterministic stand-in
     for the race a real rogue wins now and then)."""
-    orig, seen = plant._on_rpdo, []
+    orig = plant._take_rpdos      # RPDO1 is synchronous: it takes effect at the SYNC
 
-    def on_rpdo(i, data):
-        orig(i, data)
-        if i == 0:
-            seen.append(1)
-            if len(seen) >= from_rpdo:
-                d = plant.drives[0]
-                d.max_torque, d.latched = 30000, permille
+    def take():
+        orig()
+        d = plant.drives[0]
+        if d.rpdo_rx >= from_rpdo:
+            d.max_torque, d.latched = 30000, permille
 
-    plant._on_rpdo = on_rpdo
+    plant._take_rpdos = take
 
 
 def test_a_rogue_torque_aborts_the_run(wire):
@@ -251,11 +249,11 @@ def test_a_session_that_sees_a_rogue_torque_never_uses_the_trial(tmp_path, virtu
 
     real, calls = session_mod.run_trial, []
 
-    def run_trial(rig, frames, policy, problem):      # the rogue strikes in the second trial
+    def run_trial(rig, frames, policy, problem, **kw):      # the rogue strikes in the second trial
         calls.append(1)
         if len(calls) == 2:
             rogue_drive(rig.plant, from_rpdo=20)
-        return real(rig, frames, policy, problem)
+        return real(rig, frames, policy, problem, **kw)
 
     monkeypatch.setattr(session_mod, "run_trial", run_trial)
     cfg = Config().with_overrides(task={"T": 0.2}, method={"max_trials": 3},

@@ -41,8 +41,8 @@ def test_the_defaults_are_the_wires_former_constants():
     ("spin", -1, "spin: expected a number >= 0"),
     ("rcvbuf", 0, "rcvbuf: expected a positive number, got 0"),
     ("sync", "bcm", "sync: expected one of auto, kernel, loop, got 'bcm'"),
-    ("rx", "poll", "rx: expected one of inline, thread, got 'poll'"),
-    ("sched", "rr", "sched: expected one of default, batch, fifo, got 'rr'"),
+    ("rx", "poll", "rx: expected one of inline, got 'poll'"),
+    ("sched", "rr", "sched: expected one of default, batch, fifo, auto, got 'rr'"),
 ])
 def test_a_bad_value_is_refused_naming_the_field(field, value, says):
     with pytest.raises(SettingError) as e:
@@ -87,20 +87,17 @@ def test_the_wire_reaches_the_controller_and_the_stand_in_drives(virtual_bus):
         assert rig.plant.rpdo_timeout == 500 and rig.ctl.rpdo_timeout == 3
 
 
-def test_the_wires_rpdo_timeout_faults_a_drive_whose_master_stalls(virtual_bus):
-    """rpdo_timeout = 3: a policy that stalls 6 periods in real time faults the drives
-    (EMCY 0x8250), which the run reports; the SYNC producer is the loop on this bus, so
-    the stall must not hold SYNC back: the catch-up sends the missed SYNCs."""
-    stalled = []
-
-    def policy(j, x):
-        if j == 50 and not stalled:
-            stalled.append(j)
-            import time
-            time.sleep(0.006)
-        return np.zeros(3)
-
-    with open_rig(rig_for(virtual_bus, wire={"rpdo_timeout": 3, "timing": "realtime"})) as rig:
+def test_the_wires_rpdo_timeout_faults_a_drive_whose_setpoints_stop(virtual_bus):
+    """rpdo_timeout = 3: setpoints lost on the wire from step 50 on (SYNC still comes) fault
+    the drives after 3 SYNCs (EMCY 0x8250), which the run reports, saying the controller
+    sent them: the drive's watchdog guards the wire and a dead master. (A controller that
+    merely misses deadlines keeps feeding its last setpoints: bounded by max_missed.)"""
+    from can_bridge.faults import parse_faults
+    spec = rig_for(virtual_bus, wire={"rpdo_timeout": 3, "timing": "realtime"},
+                   faults=parse_faults(["drop:rpdo,trials=0,steps=50-"]))
+    with open_rig(spec) as rig:
         rig.ctl.reset_plant(X0)
-        rec = rig.ctl.run(policy, 300, x0_hint=X0)
-    assert rec.aborted and "EMCY 0x8250" in rec.abort_reason
+        rec = rig.ctl.run(lambda j, x: np.zeros(3), 300, x0_hint=X0)
+    assert rec.aborted and "EMCY 0x8250" in rec.abort_reason, rec.abort_reason
+    assert "the controller sent a setpoint in every one of the" in rec.abort_reason
+    assert 52 <= rec.steps_done <= 56

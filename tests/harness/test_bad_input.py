@@ -391,11 +391,11 @@ def test_a11_bench_progress_reaches_a_pipe_while_the_bench_runs(tmp_path):
 SILENT_PLANT = textwrap.dedent("""
     import sys
     import harness.session as session
-    real = session.run_trial
-    def run_trial(rig, *a):
+    real = session.prepare_start
+    def prepare_start(rig, *a):
         rig.plant.close()        # the plant stops answering: the reset's SDO times out
         return real(rig, *a)
-    session.run_trial = run_trial
+    session.prepare_start = prepare_start
     from harness.cli import main
     sys.exit(main(sys.argv[1:]))
 """)

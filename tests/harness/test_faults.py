@@ -244,7 +244,7 @@ def runs():
 def test_drop_every_kth_setpoint_in_a_step_window(runs):
     (rec, fr, truth, missed, inj), _ = runs[0][0], runs[1]
     assert [r["step"] for r in inj] == list(range(16, 80, 7)) and {r["id"] for r in inj} == {0x202}
-    assert len(tx(fr, 0x202)) == N + 1           # the controller sent every one (+ the disable)
+    assert len(tx(fr, 0x202)) == N + 2           # it sent every one (+ the opening frame, the disable)
     assert missed == [0, 10, 0]                  # the drive missed exactly the 10 dropped ones
     assert not rec.aborted
 
@@ -252,10 +252,11 @@ def test_drop_every_kth_setpoint_in_a_step_window(runs):
 def test_duplicates_reach_the_controller_as_extra_frames(runs):
     rec, fr, truth, missed, inj = runs[0][1]
     assert len(rx(fr, 0x183)) == N + 1 + 10 and len(rx(fr, 0x192)) == N + 1 + 2 * 5
-    # the copy of the burst's last frame comes after the answer was complete: the next step
-    # sees a drive frame before any fresh encoder reading, a stale one, and ignores it
-    assert rec.frames_rx["stale"] == 10 and rec.frames_rx["tpdo"] == 3 * (N + 1)
-    assert rec.frames_rx["encoder"] == 3 * (N + 1) + 10   # encoder copies: within the burst
+    # a copy comes right behind its original (the stand-in answers in arbitration order):
+    # counted, never used twice
+    assert rec.frames_rx["duplicate"] == 10 + 2 * 5 and rec.frames_rx["stale"] == 0
+    assert rec.frames_rx["tpdo"] == 3 * (N + 1) + 10
+    assert rec.frames_rx["encoder"] == 3 * (N + 1) + 10
     assert sorted(r["step"] for r in inj if r["id"] == 0x183) == list(range(20, 30))
 
 
@@ -287,7 +288,8 @@ def test_error_frames_and_a_late_sync(runs):
     # from the setpoint stamped before SYNC 70 left (the SYNC's own stamp may come after
     # the plant has it) to the first frame of the answer: the injected 20 ms, at least
     t_before = [f[0] for j, f in at if j == 69 and f[1] == "tx" and f[2] in codec.DRIVE_RPDO_IDS][-1]
-    t_ans = [f[0] for j, f in at if j == 70 and f[1] == "rx"][0]
+    answer = codec.ENCODER_IDS + codec.DRIVE_TPDO_IDS
+    t_ans = [f[0] for j, f in at if j == 70 and f[1] == "rx" and f[2] in answer][0]
     assert t_ans - t_before >= 20e6
     assert not rec.aborted
 

@@ -144,7 +144,7 @@ def test_config_errors_are_one_line_without_traceback(tmp_path):
     bad = tmp_path / "bad.toml"
     cases = {
         "[task]\ndt = 'fast'\n": "config task.dt: expected a number",
-        "[wire]\ntiming = 'soon'\n": "config wire.timing: expected one of lockstep, realtime",
+        "[wire]\ntiming = 'soon'\n": "config wire.timing: expected one of auto, lockstep, realtime",
         "[plant]\nparams = { mass = 1.0 }\n": "unknown arm parameter 'mass'",
         "[method]\nname = 'magic'\n": "config method.name: expected one of",
         "[tsk]\n": "unknown section [tsk]",
@@ -171,7 +171,7 @@ def test_default_config_is_the_paper_task():
     np.testing.assert_array_equal(np.diag(prob.Q), [500, 100])
     np.testing.assert_array_equal(np.diag(prob.R), [1, 1, 50])
     np.testing.assert_array_equal(prob.hi, [0.2] * 3)
-    assert cfg.wire.bus == "virtual" and cfg.wire.timing == "lockstep"
+    assert cfg.wire.bus == "virtual" and cfg.wire.timing == "auto" and cfg.wire.effective_timing == "lockstep"
     r = subprocess.run(HIL + ["config", "show"], cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 0 and "[method]" in r.stdout
 

@@ -103,7 +103,7 @@ def test_every_message_validates_one_clock_per_log_and_per_trial_counters(tmp_pa
     N = log.trials()[0]["summary"]["steps"]
     for s in (m for _, m in log.topic("/trial/summary")):
         tx = s["frames_tx"]
-        assert tx["sync"] == N + 1 and tx["rpdo"] == 3 * N
+        assert tx["sync"] == N + 1 and tx["rpdo"] == 3 * N + 3   # + the opening frames
         assert tx["total"] == tx["sync"] + tx["rpdo"] + 3     # + the disable RPDOs of this trial
 
 

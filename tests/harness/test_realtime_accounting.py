@@ -4,8 +4,8 @@ assert the steps they made late, and the rule that refuses a trial, on synthetic
 
 Why the injected steps are deterministic: SYNC j leaves no earlier than t0 + jT, so a policy
 that sleeps 3 periods at step j returns after t0 + (j+3)T, past its deadline t0 + (j+1)T
-(POLICY_LATE); SYNCs j+1 and j+2 then leave at or after their own deadlines, so both have
-no answer in time (NO_ANSWER), whatever the load.
+(POLICY_LATE); SYNCs j+1 and j+2 then leave at or after their own deadlines, so both miss
+through the controller's own lateness (SYNC_LATE: not the device's), whatever the load.
 """
 from __future__ import annotations
 
@@ -73,7 +73,7 @@ class LatePolicy:
 def check_late_steps(reasons: np.ndarray, delayed: list[int]) -> None:
     for j in delayed:
         assert reasons[j] == MissReason.POLICY_LATE, (j, MissReason(reasons[j]).name)
-        assert reasons[j + 1] == MissReason.NO_ANSWER and reasons[j + 2] == MissReason.NO_ANSWER, j
+        assert reasons[j + 1] == MissReason.SYNC_LATE and reasons[j + 2] == MissReason.SYNC_LATE, j
 
 
 def test_injected_policy_delays_are_policy_late_misses_and_counted(virtual_bus):
@@ -187,7 +187,7 @@ def test_a_session_refuses_a_trial_over_max_missed_fraction(tmp_path, virtual_bu
 
     N = 200
     assert TrialData(synthetic_trial(N, missed).record, [], None, 0, 0.0, 0.0).completed()[2] == missed
-    monkeypatch.setattr(session, "run_trial", lambda rig, frames, policy, problem: synthetic_trial(N, missed))
+    monkeypatch.setattr(session, "run_trial", lambda rig, frames, policy, problem, **kw: synthetic_trial(N, missed))
     cfg = Config().with_overrides(task={"T": N * 1e-3}, method={"max_trials": 1},
                                   wire={"bus": virtual_bus, "max_missed_fraction": 0.05},
                                   output={"dir": str(tmp_path), "name": f"m{missed}"})

@@ -53,6 +53,7 @@ kind = "bias"
 target = "encoder1"
 counts = 60
 trials = 1
+steps = "1-"       # from the step after the start: a biased start is refused (start check)
 [[faults]]
 kind = "error_frame"
 target = "encoder2"
