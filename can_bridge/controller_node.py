@@ -80,7 +80,7 @@ from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
-from can_bridge import cia402_master, codec, conformance, od
+from can_bridge import cia402_master, codec, conformance, kernel_sync, od
 from can_bridge.bus import FrameHook
 from can_bridge.cia402 import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_SHUTDOWN, MODE_CST,
                                State, state_from_statusword)
@@ -543,7 +543,15 @@ class ControllerNode(CanNode):
         finally:
             if sync is not None:    # the drives are safe: now the kernel's SYNC stops
                 rec.errors.extend(sync.stop())
+                off = kernel_sync.epoch_offset()   # the loop ran on the kernel's clock
+                for a in (rec.t_sync, rec.t_meas, rec.t_sent, rec.t_answer):
+                    a -= off
                 rec.t0, rec.sync = rec.t_sync[0], "kernel"
+            if sync is None:    # the answers after the last step (the log, ground truth)
+                try:
+                    self.port.drain()
+                except Exception:
+                    pass
             self._quiet(False, timing)
             restore()
             host.unplace(cpus)

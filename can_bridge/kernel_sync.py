@@ -1,16 +1,17 @@
 """Real time over SocketCAN with SYNC from the kernel: `KernelSync`, used by `sync_loop.run_loop`.
 
-The broadcast manager (CAN_BCM; python-can's `send_periodic` on the socketcan interface is
-a TX_SETUP) sends SYNC: the 240 frames with counters 1..240 cycled every `period - trim`,
-n + 1 of them, then it stops by itself. Its timer re-arms from its own expiry, so a kernel
+The broadcast manager (CAN_BCM, a TX_SETUP of our own: `BcmTask`) sends SYNC: the 240 frames
+with counters 1..240 cycled every `period - trim`, n + 1 of them, the first one interval
+after the loop is ready, then it stops by itself. Its timer re-arms from its own expiry, so a kernel
 whose timers fire L late stretches every period by L; `trim` ([wire] sync_trim) takes that
 off. The loop does not pace SYNC, it reads it: during a run the controller's hot socket
 also receives SYNC and, with CAN_RAW_RECV_OWN_MSGS, the controller's own setpoints, so one
 socket holds everything in wire order (the loopback of vcan and of echo-capable drivers is
 that order), each frame with the kernel's receive timestamp:
 
-- step j starts when SYNC j is read; its time is SYNC j's timestamp; its deadline is one
-  interval later. Frames read before SYNC j (a late answer to j-1) go to the loop, which
+- step j starts when SYNC j is read; its time is SYNC j's timestamp, and the loop keeps its
+  time on that clock (time.time(): in the UML guest it and perf_counter disagree by up to
+  0.7 ms at times); its deadline is one interval later. Frames read before SYNC j (a late answer to j-1) go to the loop, which
   counts them stale; reading stops at SYNC j+1, so a step's answer is exactly what came
   between its SYNC and the next;
 - a drive latched at SYNC j the last of our setpoints whose echo came before SYNC j, per
@@ -30,6 +31,7 @@ from __future__ import annotations
 
 import math
 import socket
+import struct
 import time
 from collections import deque
 from typing import Optional
@@ -43,6 +45,42 @@ from can_bridge.sync_loop import Abort
 
 _RPDO = {fid: k for k, fid in enumerate(codec.DRIVE_RPDO_IDS)}
 STREAM_IDS = (codec.SYNC_ID,) + codec.DRIVE_RPDO_IDS   # what the hot socket adds for a run
+
+
+_BCM_HEAD = struct.Struct("@3I4l2I0q")     # struct bcm_msg_head (linux/can/bcm.h)
+_CAN_FRAME = struct.Struct("=IB3x8s")
+TX_SETUP, TX_DELETE = 1, 2
+SETTIMER, STARTTIMER = 0x0001, 0x0002
+
+
+class BcmTask:
+    """A broadcast-manager transmit task of our own (the kernel ABI, linux/can/bcm.h):
+    `count` frames of `frames`, cycled, one every `interval`, the first one interval after
+    the start (no TX_ANNOUNCE: the loop is reading before SYNC 0 leaves), then none. The
+    kernel deletes it with the socket if this process dies."""
+
+    def __init__(self, channel: str, can_id: int, frames: list[bytes], interval: float,
+                 count: int) -> None:
+        self.sock = socket.socket(socket.AF_CAN, socket.SOCK_DGRAM, socket.CAN_BCM)
+        try:
+            self.sock.connect((channel,))
+            sec = int(interval)
+            usec = int(round((interval - sec) * 1e6))
+            head = _BCM_HEAD.pack(TX_SETUP, SETTIMER | STARTTIMER, count, sec, usec, 0, 0,
+                                  can_id, len(frames))
+            self.sock.send(head + b"".join(_CAN_FRAME.pack(can_id, len(d), d) for d in frames))
+        except OSError:
+            self.sock.close()
+            raise
+        self.can_id = can_id
+
+    def stop(self) -> None:
+        try:
+            self.sock.send(_BCM_HEAD.pack(TX_DELETE, 0, 0, 0, 0, 0, 0, self.can_id, 0))
+        except OSError:
+            pass      # already over (count frames sent): nothing to delete
+        finally:
+            self.sock.close()
 
 
 def bcm_available() -> bool:
@@ -77,10 +115,8 @@ class KernelSync:
         self.period, self.interval = period, period - trim
         self.timeout = timeout      # s: SYNC j must follow SYNC j-1 within this
         self.poll = poll            # (kept for the settings; the stream is polled when busy)
-        self._bus = canbus.open_bus(spec, ())      # the broadcast manager's: receives nothing
-        self._frames = [can.Message(arbitration_id=codec.SYNC_ID, data=codec.encode_sync(c),
-                                    is_extended_id=False)
-                        for c in range(1, codec.SYNC_COUNTER_MAX + 1)]
+        self.channel = spec.channel
+        self._frames = [codec.encode_sync(c) for c in range(1, codec.SYNC_COUNTER_MAX + 1)]
         self._task = None
         self.port = None
         self.sent = 0
@@ -103,8 +139,6 @@ class KernelSync:
         self.pending = 0
         self.sent = 0
         self._stopping = False
-        self._offset = epoch_offset()
-        self._refresh = 256         # steps between re-reads of the clocks' offset
         self._last = time.time()
         self._j = -1
         self._wait = self.period    # the blocking receive's timeout (not busy)
@@ -116,13 +150,17 @@ class KernelSync:
         self._n = n
 
     def go(self) -> None:
-        """SYNC 0 leaves now (the loop calls this when it is ready to read it: starting the
-        task earlier leaves the loop behind from its first step, milliseconds in the UML
-        guest, and a drive that sees no setpoint for 10 SYNCs faults)."""
-        self._last = time.time()
-        self._task = self._bus.send_periodic(self._frames, self.interval,
-                                             duration=(self._n + 1.5) * self.interval,
-                                             store_task=False)
+        """SYNC 0 leaves one interval from now (the loop calls this when it is ready to read
+        it: a task that starts earlier leaves the loop behind from its first step,
+        milliseconds in the UML guest, where a drive that sees no setpoint for 10 SYNCs
+        faults)."""
+        self._last = time.time() + self.interval
+        try:
+            self._task = BcmTask(self.channel, codec.SYNC_ID, self._frames, self.interval,
+                                 self._n + 1)
+        except OSError as exc:
+            raise Abort(f"the kernel's SYNC task could not start on {self.channel}: "
+                        f"{exc.strerror or exc}") from None
 
     def _own_msgs(self, on: int) -> None:
         """Our own frames back on the hot socket, in wire order (SocketCAN; a virtual bus
@@ -158,9 +196,15 @@ class KernelSync:
             return None       # the next step has begun: its frames wait for it
         return self._take(timeout)
 
+    def over(self) -> Optional[float]:
+        """The time of the next SYNC if it has been read (the current step's period is
+        over), else None."""
+        return self._syncs[0][1] if self._syncs else None
+
     def wait(self, j: int) -> tuple[float, float]:
-        """SYNC j: its time on the wire, on the loop's clock and on the frames' (the
-        kernel's); sets `deadline`. Frames read before it go to the loop (stale there)."""
+        """SYNC j: its time on the wire (the kernel's clock, CLOCK_REALTIME, which the loop
+        runs on with this SYNC), twice (the loop's clock, the frames'); sets `deadline`.
+        Frames read before it go to the loop (stale there)."""
         c = j % codec.SYNC_COUNTER_MAX + 1
         held, k = self._held, 0
         tmo = 0.0 if self.busy else self._wait
@@ -178,8 +222,6 @@ class KernelSync:
             raise Abort(f"SYNC {j}: a SYNC with counter {data.hex() or 'none'} on the bus, "
                         f"expected {c:02x}: another SYNC producer, or frames lost on the "
                         "controller's socket")
-        if j % self._refresh == 0:
-            self._offset = epoch_offset()
         self._last = ts
         self.sent += 1
         self._j = j
@@ -187,9 +229,8 @@ class KernelSync:
         if self.pending and j > 0 and not rec.miss[j - 1]:   # echoed after this SYNC: late
             rec.miss[j - 1], rec.miss_reason[j - 1] = True, MissReason.SEND_LATE
         self._log(data, ts)
-        t = ts - self._offset
-        self.deadline = t + self.interval
-        return t, ts
+        self.deadline = ts + self.interval
+        return ts, ts
 
     def _log(self, data: bytes, ts: float) -> None:
         """The kernel's SYNC to the frame tap, as sent by us."""
@@ -252,4 +293,3 @@ class KernelSync:
 
     def close(self) -> None:
         self.stop()
-        self._bus.shutdown()

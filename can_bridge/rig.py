@@ -260,7 +260,7 @@ def open_rig(spec: RigSpec, on_frame: Optional[FrameHook] = None) -> Rig:
                        on_frame=on_frame)
         if rig.proc is not None and spec.truth:   # truth from the plant's frames, as tapped
             from can_bridge.truth import TruthTap
-            rig.truth = on_frame = TruthTap(on_frame)
+            rig.truth = options["on_frame"] = TruthTap(on_frame)
         rig.ctl = ControllerNode(bus, **{**options, **spec.controller})
         try:
             bench = spec.bench if spec.bench is not None else (None if w.start_plant else False)

@@ -69,6 +69,7 @@ RECENT = 10   # cycles a drive may hold a setpoint without RPDO (its RPDO watchd
 YIELD_EVERY = 5e-3
 YIELD_S = 50e-6
 PAUSE = 2e-3         # s: a gap of the loop's own clock beyond what it waited is a pause
+HOLD_EVERY = 4       # missed steps between two sends of the held setpoints (real time)
 CHECK_EVERY = 16     # frames between clock reads while frames keep coming
 
 
@@ -117,10 +118,15 @@ def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, 
     port = node.port
     send, send_many = port.send, port.send_many
     recv = port.recv_frame
+    over = None           # kernel SYNC: the next SYNC's time once it is on the wire
     if sync is not None:
-        recv, send_many = sync.recv, sync.send_many
+        recv, send_many, over = sync.recv, sync.send_many, sync.over
     stamped = port.stamps            # frame times comparable with the loop's SYNC stamps
-    now = time.perf_counter          # the loop's clock; frames are on time.time()'s
+    # the loop's clock: perf_counter (monotonic); with the kernel's SYNC every decision is
+    # about the wire's timestamps, so the loop runs on their clock (CLOCK_REALTIME): the
+    # two disagree by up to 0.7 ms at times in the UML guest (measured), the caller maps
+    # the record back (ControllerNode.run)
+    now = time.time if sync is not None else time.perf_counter
     wall = time.time
     T = node.period
     realtime = timing == Timing.REALTIME
@@ -172,9 +178,11 @@ def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, 
     # so a stale buffer (the previous run's disable) is overwritten before SYNC 0
     first = [(rpdo_ids[k], codec.encode_rpdo(CW_ENABLE_OPERATION, 0)) for k in range(3)]
     outbox: list[tuple[int, bytes]] = [] if realtime else first   # lockstep: the next burst
-    # real time, a missed step: the last setpoints again, so the drives' RPDO watchdog stays
-    # the guard against a dead controller (CANopen masters send process data every cycle);
-    # the controller's own misses are bounded by max_missed, and counted
+    # real time, a run of missed steps: the last setpoints again, at its first step and
+    # every HOLD_EVERY, so the drives' RPDO watchdog (10 SYNCs) stays the guard against a
+    # dead controller (CANopen masters send process data every cycle), and a controller
+    # that is behind catches up without a send a step; its own misses are bounded by
+    # max_missed, and counted
     held = first
     est_x, q_meas, enc_raw, enc_status, enc_valid = (rec.x, rec.q_meas, rec.enc_raw,
                                                      rec.enc_status, rec.enc_valid)
@@ -278,6 +286,9 @@ def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, 
             else:
                 r = recv(tmo)
                 k += 1
+                if r is None and over is not None and over() is not None:
+                    draining = True   # the next SYNC is on the wire: the period is over, no
+                    continue          # clock to read (a step that is behind catches up)
                 if r is None or k >= CHECK_EVERY:
                     k = 0
                     t = now()
@@ -379,7 +390,8 @@ def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, 
             else:
                 cnt["rx_bad_id"] += 1
                 note(f"SYNC {j}: unexpected CAN frame 0x{fid:03X} ignored")
-        t_meas = now()
+        t_next = over() if over is not None else None
+        t_meas = now() if t_next is None else t_next   # behind: at least the next SYNC's time
         gap = t_meas - t_prev - tmo
         if gap > pause:
             pause = gap
@@ -407,8 +419,8 @@ def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, 
             if missed_run > node.max_missed:
                 raise Abort(f"SYNC {j}: {missed_run} consecutive periods without a complete "
                             f"answer in time (missing now: {missing})" + (f"; {why}" if why else ""))
-            if j < n:
-                send_many(held)          # the drives keep their setpoints, fed (see `held`)
+            if j < n and missed_run % HOLD_EVERY == 1:   # the drives keep their setpoints, fed
+                send_many(held)
                 cnt["tx_rpdo"] += 3
                 cnt["tx_hold"] += 1
             continue
@@ -483,13 +495,14 @@ def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, 
                             f"in time (now: {MissReason(rec.miss_reason[j]).text}"
                             + (f"; {lateness(j, a, t_sync, w_sync, t_left, pause)})"
                                if lateness(j, a, t_sync, w_sync, t_left, pause) else ")"))
-            send_many(held)
-            cnt["tx_rpdo"] += 3
-            cnt["tx_hold"] += 1
+            if missed_run % HOLD_EVERY == 1:
+                send_many(held)
+                cnt["tx_rpdo"] += 3
+                cnt["tx_hold"] += 1
             continue
         missed_run = 0
         # ---- policy
-        t_call = now()
+        t_call = now() if over is None else t_meas   # kernel SYNC: one clock read fewer
         try:
             u = policy(j, x)
         except Exception as exc:

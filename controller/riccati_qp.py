@@ -187,6 +187,9 @@ class LQSolution:
     stages: int = 0       # stages refactorised in total (N per full recursion)
 
 
+CONFIRM_SETS = 8   # PDAS sets allowed to confirm the projected Newton point
+
+
 class RiccatiBoxQP:
     """The solver for one LQP (its data fixed, dx_0 free): `solve`, then `resolve` for
     other initial states (see the module docstring)."""
@@ -300,10 +303,11 @@ class RiccatiBoxQP:
         upper = (self.upper & (g <= self.tol_g)) | (free & (du > lqp.ub + self.tol_u))
         return lower, upper
 
-    def _pdas(self, dx0, k_hi: int, iterations: int, stages: int):
-        """PDAS from the current sets, whose factors are valid above stage k_hi."""
+    def _pdas(self, dx0, k_hi: int, iterations: int, stages: int, budget: int | None = None):
+        """PDAS from the current sets, whose factors are valid above stage k_hi, for at most
+        `budget` sets (default max_pdas)."""
         seen = set()
-        for _ in range(self.max_pdas):
+        for _ in range(self.max_pdas if budget is None else budget):
             if k_hi >= 0:
                 self._backward(k_hi)
                 stages += k_hi + 1
@@ -360,7 +364,9 @@ class RiccatiBoxQP:
         self.lower = np.zeros_like(lower)
         self.upper = np.zeros_like(upper)
         self._set_active(lower, upper)
-        sol = self._pdas(dx0, self.N - 1, iterations, stages)
+        # a few sets, whatever max_pdas: at a degenerate bound (g ~ 0) the tolerance that
+        # identified the set and PDAS's own rule can differ by one set
+        sol = self._pdas(dx0, self.N - 1, iterations, stages, budget=max(self.max_pdas, CONFIRM_SETS))
         if sol is None:
             raise QPError("Riccati QP: no convergence (PDAS cycled after projected Newton)")
         sol.method = "projected newton"

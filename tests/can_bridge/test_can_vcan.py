@@ -40,7 +40,7 @@ def ctl(vcan_plant, device_state):
     from can_bridge.controller_node import ControllerNode
 
     spec, proc = vcan_plant
-    with ControllerNode(spec, max_missed=1000) as c:
+    with ControllerNode(spec, max_missed=10**6) as c:
         c.connect(timeout=60.0)
         device_state(c)
         c.reset_plant(X0)

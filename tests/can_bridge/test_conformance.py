@@ -28,11 +28,14 @@ from can_bridge.cia402_master import DriveError
 from can_bridge.controller_node import ControllerNode
 from can_bridge.plant_node import PlantNode
 from can_bridge.rig import PlantProcess, start_plant_process, stop_plant_process
+from can_bridge.settings import PlantSettings
 from plants.params import X0
 
 PERIOD = 1e-3
 RPDO_TIMEOUT = 50        # SYNCs without a setpoint before a drive faults (host hiccups: long)
-MARKER = codec.DRIVE_TPDO_IDS[2]   # drive 3's TPDO closes every burst
+# drive 3's TPDO closes every burst: the stand-in here answers encoders first (its option;
+# the controller takes any order, test_answer_order.py), so this master needs no timing
+MARKER = codec.DRIVE_TPDO_IDS[2]
 
 
 def pack(fmt: str, *v) -> bytes:
@@ -143,7 +146,8 @@ def variables(obj_dict):
 
 @pytest.fixture
 def virtual(virtual_bus):
-    plant = PlantNode(virtual_bus, x0=X0, period=PERIOD, rpdo_timeout=RPDO_TIMEOUT).start()
+    plant = PlantNode(virtual_bus, x0=X0, period=PERIOD, rpdo_timeout=RPDO_TIMEOUT,
+                      answer_order="encoders-first").start()
     m = Master(plant, interface="virtual", channel=virtual_bus.split(":", 1)[1])
     try:
         m.ready(5.0)
@@ -156,7 +160,8 @@ def virtual(virtual_bus):
 @pytest.fixture
 def vcan(vcan_channel):
     proc = start_plant_process(PlantProcess(bus=f"socketcan:{vcan_channel}", period=PERIOD,
-                                            x0=tuple(X0), rpdo_timeout=RPDO_TIMEOUT))
+                                            x0=tuple(X0), rpdo_timeout=RPDO_TIMEOUT,
+                                            plant=PlantSettings(answer_order="encoders-first")))
     m = None
     try:
         m = Master(interface="socketcan", channel=vcan_channel)

@@ -38,7 +38,7 @@ class Hook:
 
 
 @pytest.fixture
-def wire(virtual_bus):
+def wire(virtual_bus, monkeypatch):
     """(KernelSync started for 10 steps, record, counters, send SYNC j, another master's
     bus, the tap, the plant's bus)."""
     channel = virtual_bus.split(":", 1)[1]
@@ -49,7 +49,6 @@ def wire(virtual_bus):
     hot = open_bus(f"{virtual_bus},receive_own_messages=true", codec.ENCODER_IDS + STREAM_IDS)
     port = make_port(hot, hook)
     ks = KernelSync(parse_spec(virtual_bus), T, 0.0, 1 << 16, timeout=0.2)
-    ks._bus.send_periodic = lambda *a, **k: _NoTask()    # the script sends the SYNCs
     rec = RunRecord.allocate(10, T, "realtime", "encoders", "alpha-beta")
     cnt = {"rx_bad_id": 0, "rx_error_frames": 0}
 
@@ -57,6 +56,8 @@ def wire(virtual_bus):
         kernel.send(can.Message(arbitration_id=codec.SYNC_ID, data=codec.encode_sync(codec.sync_counter(j)),
                                 is_extended_id=False))
 
+    import can_bridge.kernel_sync as kernel_sync
+    monkeypatch.setattr(kernel_sync, "BcmTask", lambda *a, **k: _NoTask())   # the script sends SYNC
     ks.start(10, rec, cnt, port, busy=True)
     ks.go()
     try:
@@ -81,11 +82,10 @@ def answer(plant, j):
 
 def test_a_step_is_timed_from_its_sync_on_the_wire(wire):
     ks, rec, _, sync, _, hook, _ = wire
-    t_sent, w_sent = time.perf_counter(), time.time()
+    w_sent = time.time()
     sync(0)
     t, w = ks.wait(0)
-    assert abs(t - t_sent) < 0.01        # the frame's own time, on the loop's clock ...
-    assert abs(w - w_sent) < 0.01        # ... and on the frames' (the epoch)
+    assert t == w and abs(w - w_sent) < 0.01   # the frame's own time: the loop runs on it
     assert ks.deadline == t + T
     assert hook.seen == [(codec.SYNC_ID, "tx")]   # the kernel's SYNC is logged as ours
 

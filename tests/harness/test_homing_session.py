@@ -25,10 +25,11 @@ def quiet(*_):
 
 
 def session(tmp_path, name, bus, **sections):
-    cfg = Config().with_overrides(task={"T": T}, method={"max_trials": TRIALS},
-                                  output={"dir": str(tmp_path), "name": name},
-                                  **{"wire": {"bus": bus}, **sections})
-    return Session(cfg, out=quiet)
+    base = {"task": {"T": T}, "method": {"max_trials": TRIALS},
+            "output": {"dir": str(tmp_path), "name": name}, "wire": {"bus": bus}}
+    for k, v in sections.items():
+        base[k] = {**base.get(k, {}), **v}
+    return Session(Config().with_overrides(**base), out=quiet)
 
 
 @pytest.fixture(scope="module")
@@ -124,3 +125,17 @@ def test_explicit_lockstep_on_a_robot_warns_in_one_line(capsys):
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert lines[0].startswith("hil: warning: timing = lockstep with a device the harness did not start")
     assert len(lines) == 2 and lines[1].startswith("hil: error:")
+
+
+@pytest.mark.vcan
+def test_homing_over_vcan_with_a_plant_that_does_not_reset(tmp_path, vcan_channel):
+    """The stand-in as its own process, refusing resets: every trial homed, started at x0."""
+    s = session(tmp_path, "vcan-homing", f"socketcan:{vcan_channel}", plant={"reset": False},
+                task={"T": 0.3}, method={"max_trials": 3})
+    res = s.run()
+    log = open_log(res.path)
+    assert len(res.outcomes) == 3
+    assert len([e for _, e in log.topic("/session/event") if e["kind"] == "homing"]) == 3
+    for t in log.trials():
+        x0 = t["steps"]["x"][0]
+        assert np.all(np.abs(x0[:3] - np.asarray(X0[:3])) <= 3 * COUNT + 1e-12), t["trial"]

@@ -134,7 +134,9 @@ def test_vcan_log_equals_an_independent_recording_of_the_bus(tmp_path, vcan_chan
     end = len(seen) - 1 - seen[::-1].index(lastf)
     window = seen[start:end + 1]
     from collections import Counter
-    assert Counter(window) == Counter(logged), (len(window), len(logged))
+    extra, missing = Counter(logged) - Counter(window), Counter(window) - Counter(logged)
+    assert not extra and not missing, (len(window), len(logged), sorted(extra.items())[:8],
+                                       sorted(missing.items())[:8])
 
 
 RECORDER = r"""
