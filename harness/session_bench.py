@@ -78,10 +78,18 @@ def run(config, out_dir: Path, keep: bool = False) -> dict:
     from harness.analyze import open_log
     from harness.session import Session
 
+    from plants.errors import UserError
+
     t = time.perf_counter()
-    result = Session(config, out_dir / "bench-session.mcap", out=lambda *a: None, overwrite=True).run()
+    aborted = ""
+    path = out_dir / "bench-session.mcap"
+    try:
+        result = Session(config, path, out=lambda *a: None, overwrite=True).run()
+    except UserError as exc:      # an aborted session: its figures up to the abort
+        aborted = str(exc)
+        result = None
     wall = time.perf_counter() - t
-    log = open_log(result.path)
+    log = open_log(path)
     trials = [t for t in log.trials() if t["summary"]]
     T = config.task.T
     walls = [t["summary"]["wall_s"] for t in trials]
@@ -90,12 +98,17 @@ def run(config, out_dir: Path, keep: bool = False) -> dict:
         st = t["steps"][~t["steps"]["final"].astype(bool)]
         policy.append(st["policy_us"])
         compute.append(st["compute_us"])
-    size = result.path.stat().st_size
-    an = analyze_child(result.path)
-    alone = policy_alone(config, log, trials[-1]["trial"]) if len(trials) > 1 else _pcts([])
+    size = path.stat().st_size
+    an = analyze_child(path)
+    alone = (policy_alone(config, log, trials[-1]["trial"])
+             if len(trials) > 1 and not trials[-1]["summary"]["aborted"] else _pcts([]))
     pol = _pcts(np.concatenate(policy)) if policy else _pcts([])
+    misses = [int(t["summary"].get("misses", 0)) for t in trials]
     return {
         "trials": len(trials), "T_s": T, "session_wall_s": wall,
+        "timing": str(config.wire.effective_timing), "bus": config.wire.bus,
+        "aborted": aborted, "misses_per_trial": misses,
+        "miss_pct": 100.0 * sum(misses) / max(1, len(trials) * config.make_problem().N),
         "sim_s_per_wall_s": len(trials) * T / wall,
         "loop_sim_s_per_wall_s": T / float(np.median(walls)) if walls else float("nan"),
         "trial_wall_s": _pcts(walls),
@@ -106,7 +119,8 @@ def run(config, out_dir: Path, keep: bool = False) -> dict:
         "compute_in_session_us": _pcts(np.concatenate(compute)) if compute else _pcts([]),
         "log_mb_per_trial": size / 1e6 / max(len(trials), 1), "log_mb": size / 1e6,
         "analyze_s": an["s"], "analyze_peak_mb": an["peak_mb"],
-        "best_cost": result.best_cost, "log": str(result.path) if keep else None,
+        "best_cost": result.best_cost if result is not None else float("nan"),
+        "log": str(path) if keep else None,
     }
 
 
@@ -114,7 +128,10 @@ def print_table(r: dict) -> None:
     def p(d, unit, scale=1.0, fmt=".1f"):
         return f"p50 {d['p50'] * scale:{fmt}} {unit}, p99 {d['p99'] * scale:{fmt}}, max {d['max'] * scale:{fmt}}"
     rows = [
-        ("trials x T", f"{r['trials']} x {r['T_s']:g} s in {r['session_wall_s']:.2f} s of wall time"),
+        ("trials x T", f"{r['trials']} x {r['T_s']:g} s in {r['session_wall_s']:.2f} s of wall time "
+                       f"({r['bus']}, {r['timing']})"),
+        ("deadline misses", f"{r['miss_pct']:.3f} % of the steps; per trial {r['misses_per_trial']}"
+                            + (f"; ABORTED: {r['aborted']}" if r["aborted"] else "")),
         ("sim s per wall s", f"{r['sim_s_per_wall_s']:.2f} (session), {r['loop_sim_s_per_wall_s']:.2f} (one trial's loop)"),
         ("trial wall", p(r["trial_wall_s"], "s", fmt=".3f")),
         ("sweep", p(r["sweep_ms"], "ms")),
