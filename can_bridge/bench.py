@@ -31,14 +31,14 @@ from typing import Optional
 
 import numpy as np
 
-from can_bridge.settings import EstimatorName, RxPath, Scheduling, Sensing, SyncSource, Timing
+from can_bridge.wire.settings import EstimatorName, RxPath, Scheduling, Sensing, SyncSource, Timing
 from plants.fields import choices
 
 
 def bench_codec(n: int = 20000) -> dict:
     import cantools
     from importlib import resources
-    from can_bridge import codec
+    from can_bridge.wire import codec
 
     db = cantools.database.load_file(str(resources.files("can_bridge") / "arm.dbc"))
     rp = db.get_message_by_frame_id(codec.DRIVE_RPDO_IDS[0])
@@ -136,7 +136,7 @@ def bench_wire(bus: str, n: int = 3000) -> dict:
 def bench_realtime(bus: str, seconds: float = 10.0, period: float = 1e-3, *, sync: str = "auto",
                    rx: str = "inline", trim: float = 0.0, spin: float = 2e-4,
                    strict: bool = False, probe: bool = True) -> dict:
-    from can_bridge.bus import parse_spec
+    from can_bridge.wire.bus import parse_spec
     from controller.pd import PDStep
     from plants.params import X0
 
@@ -171,7 +171,7 @@ def bench_realtime(bus: str, seconds: float = 10.0, period: float = 1e-3, *, syn
         out["sync_lateness_us"] = _pcts(rec.sync_lateness)
     wit_t = None
     if witness is not None:
-        from can_bridge.kernel_sync import epoch_offset
+        from can_bridge.master.kernel_sync import epoch_offset
         from can_bridge.rt_probe import sync_times
         ts, counters = sync_times(witness.take())
         witness.close()
@@ -239,9 +239,9 @@ def bench_estimator(seconds: float = 4.0, period: float = 1e-3) -> dict:
     trajectory). Reported: RMS and max |qd_est - qd_true| over the run, during the step
     response (0.5-1.5 s, lag dominates) and while settling (2-4 s, quantisation noise
     dominates); holding x0 at rest the counts are constant and the error is 0."""
-    from can_bridge.controller_node import ControllerNode
-    from can_bridge.plant_node import PlantNode
-    from can_bridge.truth import TruthRecorder
+    from can_bridge.master.controller_node import ControllerNode
+    from can_bridge.device.plant_node import PlantNode
+    from can_bridge.device.truth import TruthRecorder
     from controller.pd import PDStep
     from plants.params import X0
 

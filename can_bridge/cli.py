@@ -15,7 +15,7 @@ import signal
 import sys
 from typing import Optional
 
-from can_bridge.settings import AnswerOrder, PlantSettings, Scheduling, SetpointTiming
+from can_bridge.wire.settings import AnswerOrder, PlantSettings, Scheduling, SetpointTiming
 from plants.errors import UserError, run_command
 from plants.fields import choices
 from plants.params import parse_overrides

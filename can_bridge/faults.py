@@ -56,8 +56,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Optional
 
-from can_bridge import codec
-from can_bridge.cia402 import State
+from can_bridge.wire import codec
+from can_bridge.device.cia402 import State
 from plants.errors import UserError
 
 INF = 1 << 62   # an open upper bound of a window

@@ -13,7 +13,7 @@ from __future__ import annotations
 import gc
 import os
 
-from can_bridge.settings import Scheduling
+from can_bridge.wire.settings import Scheduling
 from plants.errors import UserError
 
 

@@ -26,16 +26,16 @@ from typing import TYPE_CHECKING, Optional
 
 import numpy as np
 
-from can_bridge.bus import FrameHook, parse_spec
-from can_bridge.settings import PlantSettings, Scheduling, SetpointTiming, WireSettings
+from can_bridge.wire.bus import FrameHook, parse_spec
+from can_bridge.wire.settings import PlantSettings, Scheduling, SetpointTiming, WireSettings
 from plants.errors import UserError
 from plants.params import X0
 
 if TYPE_CHECKING:
-    from can_bridge.controller_node import ControllerNode
-    from can_bridge.plant_node import PlantNode
+    from can_bridge.master.controller_node import ControllerNode
+    from can_bridge.device.plant_node import PlantNode
     from can_bridge.faults import RigFaults
-    from can_bridge.truth import TruthRecorder, TruthTap
+    from can_bridge.device.truth import TruthRecorder, TruthTap
 
 
 class NullPlant:
@@ -99,7 +99,7 @@ class PlantProcess:
 
     def node(self, on_step=None, on_frame: Optional[FrameHook] = None):
         """The PlantNode of this specification (not started)."""
-        from can_bridge.plant_node import PlantNode
+        from can_bridge.device.plant_node import PlantNode
 
         p = self.plant
         node = PlantNode(self.bus, NullPlant(self.period) if self.null_plant else None,
@@ -223,7 +223,7 @@ class Rig:
 
 def open_rig(spec: RigSpec, on_frame: Optional[FrameHook] = None) -> Rig:
     """Bring the rig up (see the module docstring); a clear UserError if it cannot be."""
-    from can_bridge.controller_node import ControllerNode
+    from can_bridge.master.controller_node import ControllerNode
 
     w = spec.wire
     bus = parse_spec(w.bus)
@@ -243,7 +243,7 @@ def open_rig(spec: RigSpec, on_frame: Optional[FrameHook] = None) -> Rig:
             if rig.faults is not None:
                 rig.faults.layer = rig.plant.faults
             if spec.truth:
-                from can_bridge.truth import TruthRecorder
+                from can_bridge.device.truth import TruthRecorder
                 rig.truth = TruthRecorder(rig.plant)
         elif w.start_plant:
             rig.proc = start_plant_process(spec.plant_process(bus.text, truth_stream=spec.truth,
@@ -259,7 +259,7 @@ def open_rig(spec: RigSpec, on_frame: Optional[FrameHook] = None) -> Rig:
                        busy_wait=w.busy_wait, answer_reserve=w.answer_reserve,
                        on_frame=on_frame)
         if rig.proc is not None and spec.truth:   # truth from the plant's frames, as tapped
-            from can_bridge.truth import TruthTap
+            from can_bridge.device.truth import TruthTap
             rig.truth = options["on_frame"] = TruthTap(on_frame)
         rig.ctl = ControllerNode(bus, **{**options, **spec.controller})
         try:

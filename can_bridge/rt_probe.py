@@ -27,7 +27,7 @@ from typing import Optional
 
 import numpy as np
 
-from can_bridge import codec
+from can_bridge.wire import codec
 
 _TIMESPEC = struct.Struct("@ll")
 _FRAME = struct.Struct("=IB3x8s")

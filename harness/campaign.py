@@ -289,7 +289,7 @@ def load_campaign(path: str | Path, root: str | Path | None = None, extra: dict 
 
 def rig_resource(bus: str) -> str | None:
     """The Dask resource of a real bus (`rig-socketcan-can0`); None for a virtual one."""
-    from can_bridge.bus import parse_spec
+    from can_bridge.wire.bus import parse_spec
 
     spec = parse_spec(bus)
     if spec.is_virtual:
@@ -299,7 +299,7 @@ def rig_resource(bus: str) -> str | None:
 
 def own_channel(cfg: Config, tag: str) -> Config:
     """cfg on a virtual channel of its own (virtual:campaign-<tag>); a real bus unchanged."""
-    from can_bridge.bus import parse_spec
+    from can_bridge.wire.bus import parse_spec
 
     spec = parse_spec(cfg.wire.bus)
     if not spec.is_virtual:

@@ -80,11 +80,11 @@ def duration(s: float) -> str:
 def _summaries(path: Path) -> list[dict]:
     """The trial summaries of a log, through the MCAP index: only the chunks that hold one,
     only those messages (each chunk's record by record: 20-70x slower); record by record
-    through harness.analyze if the file was cut (no index)."""
+    through harness.log.analyze if the file was cut (no index)."""
     try:
         return _indexed(path, "/trial/summary")
     except Exception:   # cut, or written otherwise: the reader that follows any file
-        from harness.analyze import open_log
+        from harness.log.analyze import open_log
         return [m for _, m in open_log(path, columns=("final",), truth=False).topic("/trial/summary")]
 
 

@@ -12,7 +12,7 @@ import json
 import sys
 from pathlib import Path
 
-from can_bridge.settings import Sensing, TimingSetting
+from can_bridge.wire.settings import Sensing, TimingSetting
 from controller.method import Hessian, MethodName
 from harness.config import load_config, parse_sets
 from plants.errors import UserError
@@ -188,9 +188,9 @@ def register(sub) -> None:
     wire.set_defaults(func=_bench_wire)
 
     saf = bsub.add_parser("safety", help="time to the safe state for each fault (docs/safety.md)",
-                          description="Forwards to python -m harness.safety_bench: --bus (default "
+                          description="Forwards to python -m harness.bench.safety: --bus (default "
                                       "socketcan:vcan0), --tries, --scenarios, --timings, --json.")
-    saf.add_argument("rest", nargs="*", metavar="ARG", help="arguments of harness.safety_bench")
+    saf.add_argument("rest", nargs="*", metavar="ARG", help="arguments of harness.bench.safety")
     saf.set_defaults(func=_bench_safety)
 
     tim = bsub.add_parser("timing", help="online step, offline sweep and MPC step timings",
@@ -201,7 +201,7 @@ def register(sub) -> None:
     tim.add_argument("--json", default=None, metavar="FILE", help="write the figures as JSON (- for stdout)")
     tim.set_defaults(func=_bench_timing)
 
-    from harness.session_bench import register as register_session_bench
+    from harness.bench.session import register as register_session_bench
     register_session_bench(bsub)   # hil bench session
     register_campaign(sub)
     from harness.testing import register as register_testing
@@ -260,7 +260,7 @@ def _config_show(args):
 
 @file_errors
 def _analyze(args):
-    from harness.analyze import SUMMARY_COLUMNS, open_log, plot_session, print_summary, summarize
+    from harness.log.analyze import SUMMARY_COLUMNS, open_log, plot_session, print_summary, summarize
     # the summary needs a few columns of the steps; the plots their states and controls
     log = open_log(args.log) if args.plot else open_log(args.log, SUMMARY_COLUMNS, truth=False)
     s = summarize(log)
@@ -276,27 +276,27 @@ def _analyze(args):
 
 @file_errors
 def _compare(args):
-    from harness.analyze import compare
+    from harness.log.analyze import compare
     compare(args.logs, args.plot)
     return 0
 
 
 @file_errors
 def _export(args):
-    from harness.analyze import export
+    from harness.log.analyze import export
     print(f"wrote {export(args.log, args.format, args.out)}")
     return 0
 
 
 @file_errors
 def _bench_lqr(args):
-    from harness.bench import cmd_bench_lqr
+    from harness.bench.lqr import cmd_bench_lqr
     return cmd_bench_lqr(args)
 
 
 @file_errors
 def _bench_arm(args):
-    from harness.arm_bench import cmd
+    from harness.bench.arm import cmd
     return cmd(args)
 
 
@@ -306,11 +306,11 @@ def _bench_wire(args):
 
 
 def _bench_safety(args):
-    from harness.safety_bench import main
+    from harness.bench.safety import main
     return main(args.rest)
 
 
 @file_errors
 def _bench_timing(args):
-    from harness.bench import cmd_bench_timing
+    from harness.bench.lqr import cmd_bench_timing
     return cmd_bench_timing(args)

@@ -6,8 +6,8 @@ and checks live there, once:
 
     [task]     controller.problem.ArmTask         the reaching task (T, dt, Q, R, u_max, ...)
     [model]    controller.problem.ModelSettings   the controller's model (preset, overrides)
-    [plant]    can_bridge.settings.PlantSettings  the stand-in hardware (FMU, overrides, noise)
-    [wire]     can_bridge.settings.WireSettings   bus, timing, sensing, estimator, ...
+    [plant]    can_bridge.wire.settings.PlantSettings  the stand-in hardware (FMU, overrides, noise)
+    [wire]     can_bridge.wire.settings.WireSettings   bus, timing, sensing, estimator, ...
     [method]   MethodSettings (below)             which method; HIL-OC's settings with the
                                                   arm's tuned defaults; RTI and Algorithm 1
     [homing]   controller.homing.HomingSettings   how a trial's start at x0 is reached
@@ -21,7 +21,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 import tomllib
 
-from can_bridge.settings import PlantSettings, WireSettings
+from can_bridge.wire.settings import PlantSettings, WireSettings
 from controller.hiloc import AlphaPolicy, HILOCSettings
 from controller.homing import HomingSettings
 from controller.method import MethodName

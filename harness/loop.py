@@ -11,7 +11,7 @@ import sys
 import time
 
 from can_bridge.cli import add_plant_options, floats, plant_settings
-from can_bridge.settings import EstimatorName, Sensing, Timing, TimingSetting, WireSettings
+from can_bridge.wire.settings import EstimatorName, Sensing, Timing, TimingSetting, WireSettings
 from plants.errors import UserError
 from plants.fields import choices
 

@@ -28,8 +28,8 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from can_bridge import codec
-from harness.log_channels import frame_dicts
+from can_bridge.wire import codec
+from harness.log.channels import frame_dicts
 from plants.errors import UserError
 
 HOT_RX = frozenset(codec.ENCODER_IDS + codec.DRIVE_TPDO_IDS + codec.TRUTH_IDS)
@@ -189,7 +189,7 @@ def replay(log_path: str | Path, trial: Optional[int] = None,
     result.logged_abort = s.get("abort_reason", "") if s.get("aborted") else ""
     wire = config.wire.as_dict()
     wire.update(bus=f"virtual:hil-replay-{os.getpid()}-{time.monotonic_ns()}", start_plant=True)
-    from can_bridge.settings import WireSettings
+    from can_bridge.wire.settings import WireSettings
     spec = RigSpec(wire=WireSettings(**wire), plant=config.plant, period=config.task.dt,
                    x0=tuple(problem.x0), null_plant=True)
     sent: list[tuple] = []
@@ -231,8 +231,8 @@ def play_onto(log_path: str | Path, bus: str, trial: Optional[int] = None, perio
     """Send the log's controller frames onto `bus`, paced by their logged times (or SYNC j
     at j x period); returns counts and the SYNC spacing achieved."""
     import can
-    from harness.analyze import open_log
-    from can_bridge.bus import open_bus
+    from harness.log.analyze import open_log
+    from can_bridge.wire.bus import open_bus
 
     log = open_log(log_path)
     frames = [(t, m) for t, m in frame_dicts(log.frames(trial=trial))

@@ -33,7 +33,7 @@ from controller.method import LearningMethod, Method, MethodName, TimedPolicy
 from harness.config import Config, from_dict
 from controller.homing import HomingError
 from harness.homing import prepare_start, start_check
-from harness.mcap_log import McapLog, stamp
+from harness.log.writer import McapLog, stamp
 from harness.trial import FrameBuffer, run_trial
 from plants.errors import UserError
 
@@ -94,7 +94,7 @@ def build_method(config: Config, problem, model, cache_dir: Path) -> Method:
 
 def read_session(path: str | Path):
     """(config, log) of a session log."""
-    from harness.analyze import open_log
+    from harness.log.analyze import open_log
 
     log = open_log(path)
     cfg_toml = log.metadata.get("config", {}).get("toml")
@@ -387,7 +387,7 @@ class Session:
 
 
 def _trial_of(topic: str, raw: bytes):
-    from harness.log_channels import TOPICS, message_trial
+    from harness.log.channels import TOPICS, message_trial
     if topic in TOPICS:
         return message_trial(TOPICS[topic], raw)
     return json.loads(raw).get("trial")

@@ -131,7 +131,7 @@ def collect(paths: list[str]) -> list[Scenario]:
 
 def run_scenario(sc: Scenario, out_dir: str | Path = "logs/tests", echo=None) -> ScenarioResult:
     """The scenario's session (a bus of its own on the virtual bus), then its verdicts."""
-    from harness.analyze import open_log
+    from harness.log.analyze import open_log
     from harness.session import Session
 
     cfg = sc.config
@@ -167,7 +167,7 @@ def run_scenario(sc: Scenario, out_dir: str | Path = "logs/tests", echo=None) ->
 
 
 def judge_log(log_path: str | Path, sc: Scenario) -> ScenarioResult:
-    from harness.analyze import open_log
+    from harness.log.analyze import open_log
     t0 = time.perf_counter()
     log = open_log(log_path)
     verdicts = judge(log, sc.expect)

@@ -16,13 +16,13 @@ from typing import Any
 
 import numpy as np
 
-from harness.log_channels import FRAME_RECORD, pack_frame
+from harness.log.channels import FRAME_RECORD, pack_frame
 
 
 class FrameBuffer:
-    """on_frame hook: every frame packed (harness.log_channels.FRAME_RECORD). One clock per
+    """on_frame hook: every frame packed (harness.log.channels.FRAME_RECORD). One clock per
     log, time.time()'s: a received frame keeps the time it reached the bus (the kernel's
-    receive stamp on SocketCAN, the sender's on the virtual bus; `can_bridge.node`
+    receive stamp on SocketCAN, the sender's on the virtual bus; `can_bridge.wire.node`
     re-stamps frames of interfaces with clocks of their own), a sent one the time just
     before it left. No clock is read here per frame (in the UML guest a clock read is a
     syscall of ~25 us, at ~13 frames a step), and the hot path's frames (`raw`, from the
@@ -49,7 +49,7 @@ class FrameBuffer:
                                         bool(msg.is_error_frame)))
 
     def raw(self, direction: str, arb_id: int, data: bytes, t: float | None = None) -> None:
-        """A standard data frame straight from a port (can_bridge.ports), `t` its time [s]."""
+        """A standard data frame straight from a port (can_bridge.wire.ports), `t` its time [s]."""
         t_ns = int(t * 1e9) if t else time.time_ns()
         me = threading.get_ident()
         if self._owner is None:
@@ -75,7 +75,7 @@ class FrameBuffer:
 
 @dataclass
 class TrialData:
-    record: Any              # can_bridge.controller_node.RunRecord
+    record: Any              # can_bridge.master.controller_node.RunRecord
     frames: bytes            # FrameBuffer records since the last trial (its set-up included)
     truth: dict | None       # ground truth arrays (x (M, 6), counter) or None
     t0_ns: int

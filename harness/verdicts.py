@@ -27,8 +27,8 @@ from dataclasses import dataclass, field
 import math
 from typing import Any, Callable, Optional
 
-from can_bridge import codec
-from can_bridge.cia402 import CW_DISABLE_VOLTAGE, CW_QUICK_STOP, SW_FAULT
+from can_bridge.wire import codec
+from can_bridge.device.cia402 import CW_DISABLE_VOLTAGE, CW_QUICK_STOP, SW_FAULT
 from can_bridge.faults import bool_rule, frame_ids, number_rule, one_of_rule, parse_window
 from plants.errors import UserError
 
@@ -89,7 +89,7 @@ def _fmt(v, key: str = "") -> str:
 # ---------------------------------------------------------------------------- the log, read
 
 class LogView:
-    """What the verdicts read from a log (harness.analyze.Log), indexed once."""
+    """What the verdicts read from a log (harness.log.analyze.Log), indexed once."""
 
     def __init__(self, log) -> None:
         import tomllib
@@ -515,7 +515,7 @@ def parse_expectation(obj, index: int, where: str) -> Expectation:
 
 
 def judge(log, expectations) -> list[Verdict]:
-    """A verdict per expectation, from a harness.analyze.Log."""
+    """A verdict per expectation, from a harness.log.analyze.Log."""
     v = LogView(log)
     out = []
     for e in expectations:

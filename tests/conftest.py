@@ -24,7 +24,7 @@ _counter = itertools.count()
 
 
 def _vcan_reason() -> str | None:
-    from can_bridge.bus import vcan_available
+    from can_bridge.wire.bus import vcan_available
 
     if vcan_available(_VCAN):
         return None
@@ -59,9 +59,9 @@ def virtual_bus() -> str:
 def wire(virtual_bus):
     """A stand-in plant (thread) and a connected controller on a private virtual bus,
     the FMU reset to the demo's x0. Yields (plant, controller, bus spec)."""
-    from can_bridge.controller_node import ControllerNode
+    from can_bridge.master.controller_node import ControllerNode
     from plants.params import X0
-    from can_bridge.plant_node import PlantNode
+    from can_bridge.device.plant_node import PlantNode
 
     plant = PlantNode(virtual_bus, x0=X0).start()
     ctl = ControllerNode(virtual_bus)
@@ -78,9 +78,9 @@ def known_device_state(ctl) -> None:
     """Every drive in Switch on disabled, no fault, before a test uses a shared stand-in
     (a test that aborts or raises must not leave the next one a drive in Operation enabled
     or in Fault): fault reset where needed, then Disable voltage, checked by SDO."""
-    from can_bridge import od
-    from can_bridge.cia402 import State, state_from_statusword
-    from can_bridge.cia402_master import controlword
+    from can_bridge.wire import od
+    from can_bridge.device.cia402 import State, state_from_statusword
+    from can_bridge.master.cia402_master import controlword
 
     for n in (1, 2, 3):
         if state_from_statusword(ctl.sdo_read(n, od.STATUSWORD)) == State.FAULT:

@@ -12,11 +12,11 @@ import time
 import numpy as np
 import pytest
 
-from can_bridge import codec
-from can_bridge.controller_node import ControllerNode
-from can_bridge.plant_node import PlantNode
-from can_bridge.record import MissReason
-from can_bridge.settings import AnswerOrder
+from can_bridge.wire import codec
+from can_bridge.master.controller_node import ControllerNode
+from can_bridge.device.plant_node import PlantNode
+from can_bridge.wire.record import MissReason
+from can_bridge.wire.settings import AnswerOrder
 from plants.params import X0
 
 N = 300
@@ -156,6 +156,7 @@ def test_realtime_misses_say_whose_they_were(virtual_bus):
     is a lower bound, so this holds on any host."""
     plant, c = rig(virtual_bus, AnswerOrder.ARBITRATION, timing="realtime", max_missed=1000)
     plant.rpdo_timeout = 1000          # the drives tolerate the gap: only the accounting is judged
+    plant.sync_loss_cycles = 10 ** 6   # (and a host that does not run the loop for a while)
 
     def late(j, x):
         if j == 50:

@@ -4,9 +4,9 @@ from __future__ import annotations
 import can
 import pytest
 
-from can_bridge import bus as canbus
+from can_bridge.wire import bus as canbus
 from can_bridge.host import set_scheduling
-from can_bridge.ports import VirtualPort, make_port
+from can_bridge.wire.ports import VirtualPort, make_port
 from plants.errors import UserError
 
 

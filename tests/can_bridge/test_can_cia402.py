@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from can_bridge.cia402 import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_FAULT_RESET,
+from can_bridge.device.cia402 import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_FAULT_RESET,
                                CW_QUICK_STOP, CW_SHUTDOWN, CW_SWITCH_ON, MODE_CST,
                                STATUS_PATTERN, SW_FOLLOWS_COMMAND, SW_INTERNAL_LIMIT, Drive402,
                                State, state_from_statusword)

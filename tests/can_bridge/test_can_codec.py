@@ -9,7 +9,7 @@ import cantools
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from can_bridge import codec
+from can_bridge.wire import codec
 from plants.errors import UserError
 from plants.params import TORQUE_LIMIT
 

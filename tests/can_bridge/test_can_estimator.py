@@ -5,8 +5,8 @@ import math
 
 import pytest
 
-from can_bridge import codec
-from can_bridge.estimator import AlphaBeta, Unwrapper, make_estimator
+from can_bridge.wire import codec
+from can_bridge.master.estimator import AlphaBeta, Unwrapper, make_estimator
 
 T = 1e-3
 

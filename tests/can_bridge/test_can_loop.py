@@ -6,11 +6,11 @@ import time
 import numpy as np
 import pytest
 
-from can_bridge import codec
-from can_bridge.cia402 import State
-from can_bridge.controller_node import ControllerNode, DriveError
-from can_bridge.plant_node import PlantNode
-from can_bridge.truth import TruthRecorder
+from can_bridge.wire import codec
+from can_bridge.device.cia402 import State
+from can_bridge.master.controller_node import ControllerNode, DriveError
+from can_bridge.device.plant_node import PlantNode
+from can_bridge.device.truth import TruthRecorder
 from controller.pd import PDStep, settled
 from plants.params import X0
 from plants.errors import UserError
@@ -244,8 +244,8 @@ def test_frames_with_bad_length_are_counted_and_ignored(wire):
 
 
 def test_plant_counts_bad_rpdo_and_never_uses_it(wire, virtual_bus):
-    from can_bridge.bus import open_bus
-    from can_bridge.ports import make_port
+    from can_bridge.wire.bus import open_bus
+    from can_bridge.wire.ports import make_port
 
     plant, ctl, _ = wire
     rogue = open_bus(virtual_bus)
@@ -258,8 +258,8 @@ def test_plant_counts_bad_rpdo_and_never_uses_it(wire, virtual_bus):
 
 
 def test_rpdo_timeout_faults_with_emcy(wire, virtual_bus):
-    from can_bridge.bus import open_bus
-    from can_bridge.ports import make_port
+    from can_bridge.wire.bus import open_bus
+    from can_bridge.wire.ports import make_port
 
     plant, ctl, _ = wire
     ctl.enable()

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from can_bridge import codec
+from can_bridge.wire import codec
 from controller.pd import PDStep, settled
 from plants.params import X0
 
@@ -37,10 +37,11 @@ def vcan_plant():
 
 @pytest.fixture
 def ctl(vcan_plant, device_state):
-    from can_bridge.controller_node import ControllerNode
+    from can_bridge.master.controller_node import ControllerNode
 
     spec, proc = vcan_plant
-    with ControllerNode(spec, max_missed=10**6) as c:
+    # lockstep waits up to 10 s for an answer: the guest pauses for 0.3 s now and then
+    with ControllerNode(spec, max_missed=10**6, measure_timeout=10.0) as c:
         c.connect(timeout=60.0)
         device_state(c)
         c.reset_plant(X0)
@@ -62,8 +63,8 @@ def bench(c, index, fmt="<I"):
 
 
 def test_lockstep_two_processes_matches_the_virtual_bus(ctl, virtual_bus):
-    from can_bridge.controller_node import ControllerNode
-    from can_bridge.plant_node import PlantNode
+    from can_bridge.master.controller_node import ControllerNode
+    from can_bridge.device.plant_node import PlantNode
 
     n = 4000
     policy = PDStep(T, t_step=0.5)
@@ -112,8 +113,8 @@ def test_realtime_two_processes(ctl):
 
 
 def test_ground_truth_and_ideal_sensing_across_processes(vcan_plant):
-    from can_bridge.controller_node import ControllerNode
-    from can_bridge.truth import TruthTap
+    from can_bridge.master.controller_node import ControllerNode
+    from can_bridge.device.truth import TruthTap
 
     spec, _ = vcan_plant
     listener = TruthTap()

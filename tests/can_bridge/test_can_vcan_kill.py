@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from can_bridge import codec, od
-from can_bridge.cia402 import State
+from can_bridge.wire import codec, od
+from can_bridge.device.cia402 import State
 from can_bridge.rt_probe import Witness, sync_times
 
 pytestmark = pytest.mark.vcan
@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[2]
 CHILD = r"""
 import sys
 import numpy as np
-from can_bridge.controller_node import ControllerNode
+from can_bridge.master.controller_node import ControllerNode
 c = ControllerNode(sys.argv[1], timing="realtime", max_missed=10**6)
 c.connect(timeout=60.0)
 print("connected", flush=True)
@@ -34,7 +34,7 @@ c.run(lambda j, x: np.zeros(3), 10**6)
 def test_a_controller_killed_with_sigkill_leaves_no_sync_and_the_drives_fall_safe():
     """The kernel deletes the SYNC task with the dead process's socket: no SYNC after it
     is gone, and the drives fault on SYNC loss (8 cycles)."""
-    from can_bridge.controller_node import ControllerNode
+    from can_bridge.master.controller_node import ControllerNode
     from can_bridge.rig import stop_plant_process
 
     from can_bridge.rig import PlantProcess, start_plant_process

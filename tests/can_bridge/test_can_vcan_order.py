@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from can_bridge.settings import AnswerOrder, PlantSettings
+from can_bridge.wire.settings import AnswerOrder, PlantSettings
 from controller.pd import PDStep
 from plants.params import X0
 
@@ -16,7 +16,7 @@ T = 1e-3
 
 
 def run_with(order, timing, n, device_state, **plant):
-    from can_bridge.controller_node import ControllerNode
+    from can_bridge.master.controller_node import ControllerNode
     from can_bridge.rig import PlantProcess, start_plant_process, stop_plant_process
 
     proc = start_plant_process(PlantProcess(bus=SPEC, period=T, plant=PlantSettings(answer_order=order),

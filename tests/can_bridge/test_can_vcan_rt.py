@@ -11,8 +11,8 @@ import time
 import numpy as np
 import pytest
 
-from can_bridge import codec, od
-from can_bridge.record import MissReason
+from can_bridge.wire import codec, od
+from can_bridge.wire.record import MissReason
 from can_bridge.rt_probe import Witness, sync_times
 from plants.params import X0
 
@@ -48,7 +48,7 @@ def patient_plant():
 
 @pytest.fixture
 def ctl(patient_plant, device_state):
-    from can_bridge.controller_node import ControllerNode
+    from can_bridge.master.controller_node import ControllerNode
     with ControllerNode(SPEC, timing="realtime", max_missed=10**6) as c:
         c.connect(timeout=60.0)
         device_state(c)

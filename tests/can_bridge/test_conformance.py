@@ -23,12 +23,12 @@ import pytest
 from canopen.objectdictionary import ODVariable
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from can_bridge import codec, od
-from can_bridge.cia402_master import DriveError
-from can_bridge.controller_node import ControllerNode
-from can_bridge.plant_node import PlantNode
+from can_bridge.wire import codec, od
+from can_bridge.master.cia402_master import DriveError
+from can_bridge.master.controller_node import ControllerNode
+from can_bridge.device.plant_node import PlantNode
 from can_bridge.rig import PlantProcess, start_plant_process, stop_plant_process
-from can_bridge.settings import PlantSettings
+from can_bridge.wire.settings import PlantSettings
 from plants.params import X0
 
 PERIOD = 1e-3
@@ -177,7 +177,7 @@ def vcan(vcan_channel):
 # ---- the EDS files -----------------------------------------------------------------------------
 
 def test_shipped_eds_files_are_generated_from_od():
-    assert od.stale_eds() == [], "run python -m can_bridge.od"
+    assert od.stale_eds() == [], "run python -m can_bridge.wire.od"
     assert od.main(["--check"]) == 0
 
 

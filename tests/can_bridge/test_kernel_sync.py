@@ -12,12 +12,12 @@ import time
 import can
 import pytest
 
-from can_bridge import codec
-from can_bridge.bus import open_bus, parse_spec
-from can_bridge.kernel_sync import STREAM_IDS, KernelSync, epoch_offset
-from can_bridge.ports import make_port
-from can_bridge.record import MissReason, RunRecord
-from can_bridge.sync_loop import Abort
+from can_bridge.wire import codec
+from can_bridge.wire.bus import open_bus, parse_spec
+from can_bridge.master.kernel_sync import STREAM_IDS, KernelSync, epoch_offset
+from can_bridge.wire.ports import make_port
+from can_bridge.wire.record import MissReason, RunRecord
+from can_bridge.master.sync_loop import Abort
 
 T = 0.05
 
@@ -56,7 +56,7 @@ def wire(virtual_bus, monkeypatch):
         kernel.send(can.Message(arbitration_id=codec.SYNC_ID, data=codec.encode_sync(codec.sync_counter(j)),
                                 is_extended_id=False))
 
-    import can_bridge.kernel_sync as kernel_sync
+    import can_bridge.master.kernel_sync as kernel_sync
     monkeypatch.setattr(kernel_sync, "BcmTask", lambda *a, **k: _NoTask())   # the script sends SYNC
     ks.start(10, rec, cnt, port, busy=True)
     ks.go()

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from hypothesis import given, strategies as st
 
-from can_bridge import codec
-from can_bridge.bus import open_bus
-from can_bridge.cia402 import CW_ENABLE_OPERATION, Drive402, State
+from can_bridge.wire import codec
+from can_bridge.wire.bus import open_bus
+from can_bridge.device.cia402 import CW_ENABLE_OPERATION, Drive402, State
 from can_bridge.rig import open_rig, rig_for
 
 

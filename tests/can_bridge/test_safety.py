@@ -18,11 +18,11 @@ import canopen
 import numpy as np
 import pytest
 
-from can_bridge import codec, od
-from can_bridge.cia402 import State
-from can_bridge.cia402_master import DriveError
-from can_bridge.controller_node import ControllerNode
-from can_bridge.plant_node import PlantNode
+from can_bridge.wire import codec, od
+from can_bridge.device.cia402 import State
+from can_bridge.master.cia402_master import DriveError
+from can_bridge.master.controller_node import ControllerNode
+from can_bridge.device.plant_node import PlantNode
 from plants.params import X0
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -241,7 +241,7 @@ def test_a_third_node_lowering_max_torque_is_caught_in_the_run_and_before_the_ne
 
 
 def test_a_session_that_sees_a_rogue_torque_never_uses_the_trial(tmp_path, virtual_bus, monkeypatch):
-    from harness.analyze import open_log
+    from harness.log.analyze import open_log
     from harness.config import Config
     from harness.session import Session
     import harness.session as session_mod

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from can_bridge.controller_node import ControllerNode
+from can_bridge.master.controller_node import ControllerNode
 from can_bridge.rig import open_rig, rig_for
-from can_bridge.settings import RxPath, Scheduling, SyncSource, WireSettings
+from can_bridge.wire.settings import RxPath, Scheduling, SyncSource, WireSettings
 from harness.config import Config
 from plants.errors import UserError
 from plants.fields import SettingError

@@ -2,7 +2,7 @@
 
 The plant is ArmModel(TRUE).step at dt = 1 ms (friction, cables and masses the NOMINAL
 model the policy uses does not know); the policy sees what the wire gives it: 12-bit
-encoder counts, unwrapped, and the alpha-beta velocity estimate (can_bridge.estimator at
+encoder counts, unwrapped, and the alpha-beta velocity estimate (can_bridge.master.estimator at
 the wire's default 40 Hz). The loop is the SYNC loop's order: measure, done?, policy,
 step. Every claim is checked on the TRUE state, never on what the policy measured.
 """
@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from can_bridge.codec import COUNT as WIRE_COUNT, angle_to_counts
-from can_bridge.estimator import AlphaBeta, Unwrapper
+from can_bridge.wire.codec import COUNT as WIRE_COUNT, angle_to_counts
+from can_bridge.master.estimator import AlphaBeta, Unwrapper
 from controller.homing import (COUNT, FEEDFORWARD_SHARE, MIN_DURATION_S, PEAK_ACCEL, PEAK_SPEED,
                                HomingError, HomingMode, HomingPolicy, HomingSettings, MinJerk,
                                ScalarInverseDynamics, homing_failure_message, min_jerk_duration)

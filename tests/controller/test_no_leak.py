@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from controller.hiloc import HILOC, HILOCSettings
-from harness.bench import LQRSetup
+from harness.bench.lqr import LQRSetup
 from harness.inprocess import LTIPlant, simulate_trial
 from plants.lti import LTISystem
 

@@ -133,7 +133,7 @@ def test_bad_settings_are_one_line_errors():
 # ---- Algorithm 1 --------------------------------------------------------------------------
 
 def test_algorithm1_converges_where_the_papers_step_is_still_far():
-    from harness.bench import LQRSetup
+    from harness.bench.lqr import LQRSetup
 
     setup = LQRSetup(n=10, eig_range=(-0.5, 0.5), seed=3)
     fam, _ = setup.build()

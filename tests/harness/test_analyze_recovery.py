@@ -1,4 +1,4 @@
-"""Reading a session log back (harness.analyze.open_log) from a file cut at any byte:
+"""Reading a session log back (harness.log.analyze.open_log) from a file cut at any byte:
 every trial wholly before the cut is complete, none after it, the metadata is there once
 the header records are, and every message decodes with its channel's own schema (protobuf
 from the stored FileDescriptorSet, or JSON Schema).
@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harness.analyze import open_log
-from harness.mcap_log import McapLog, stamp
+from harness.log.analyze import open_log
+from harness.log.writer import McapLog, stamp
 
 CONFIG = "[task]\nT = 0.02\n[method]\nname = 'hiloc'\n"
 T0 = 1_700_000_000_000_000_000
@@ -265,7 +265,7 @@ def test_every_message_decodes_with_its_channels_own_schema(tmp_path):
 
 def test_the_summary_from_the_few_columns_it_needs_equals_the_full_one(written):
     """`hil analyze` without --plot keeps only SUMMARY_COLUMNS of the steps, no truth."""
-    from harness.analyze import SUMMARY_COLUMNS, summarize
+    from harness.log.analyze import SUMMARY_COLUMNS, summarize
     full = summarize(open_log(written["path"]))
     light_log = open_log(written["path"], SUMMARY_COLUMNS, truth=False)
     light = summarize(light_log)

@@ -15,8 +15,8 @@ from pathlib import Path
 import can
 import pytest
 
-from can_bridge.bus import VIRTUAL_OPTIONS, open_bus, parse_spec
-from can_bridge.settings import PlantSettings
+from can_bridge.wire.bus import VIRTUAL_OPTIONS, open_bus, parse_spec
+from can_bridge.wire.settings import PlantSettings
 from controller.problem import MAX_STEPS, MAX_WEIGHT, ArmTask, ModelSettings
 from harness.config import Config
 from harness.session import Session
@@ -253,7 +253,7 @@ def test_a7_a8_bench_timing_and_lqr(tmp_path):
 
 
 def test_a7_a8_bench_arm(tmp_path):
-    from can_bridge.settings import WireSettings
+    from can_bridge.wire.settings import WireSettings
 
     # the sessions may run side by side: a busy host must not fault the drives mid-test
     patient = {"heartbeat_timeout_ms": 65535, "measure_timeout": 10.0}
@@ -357,7 +357,7 @@ def test_a11_progress_lines_reach_a_pipe_while_the_session_runs(tmp_path, virtua
 
 
 HOLD_BENCH = WAIT + textwrap.dedent("""
-    import harness.bench as bench
+    import harness.bench.lqr as bench
     real = bench.lqr_point
     calls = []
     def point(a):

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from harness import campaign_report
-from harness.analyze import open_log
+from harness.log.analyze import open_log
 from harness.campaign import load_campaign, run_campaign
 from plants.errors import UserError
 
@@ -178,7 +178,7 @@ def test_a_campaign_on_a_scheduler_and_worker_started_as_processes(tmp_path):
 
 
 def test_bench_lqr_on_the_engine_gives_what_it_gives_in_process(cluster):
-    from harness.bench import LQRSetup, run_lqr_bench
+    from harness.bench.lqr import LQRSetup, run_lqr_bench
 
     setup = LQRSetup(n=3, max_trials=3)
     here = run_lqr_bench(setup, [0.1, 0.2], 1)

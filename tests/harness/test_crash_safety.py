@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from harness.analyze import open_log
+from harness.log.analyze import open_log
 from harness.config import Config
-from harness.mcap_log import McapLog
+from harness.log.writer import McapLog
 from harness.session import Session
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -9,12 +9,12 @@ import math
 import numpy as np
 import pytest
 
-from can_bridge import codec
+from can_bridge.wire import codec
 from can_bridge.faults import (FaultyPort, KINDS, RigFaults, Recorder, _Active, parse_fault,
                                parse_faults)
 from can_bridge.rig import PlantProcess, open_rig, rig_for
 from harness.config import Config, from_dict, load_config
-from harness.log_channels import frame_tuples
+from harness.log.channels import frame_tuples
 from harness.trial import FrameBuffer
 from plants.errors import UserError
 
@@ -356,8 +356,8 @@ def test_a_session_logs_every_injection(tmp_path, virtual_bus):
     """/fault/injected in the log: one message per injection, valid against its schema; the
     log's frames and compute times show the faults."""
     jsonschema = pytest.importorskip("jsonschema")
-    from harness.analyze import open_log
-    from harness.mcap_log import SCHEMAS
+    from harness.log.analyze import open_log
+    from harness.log.writer import SCHEMAS
     from harness.session import Session
 
     cfg = Config().with_overrides(task={"T": 0.1}, method={"max_trials": 2}, wire={"bus": virtual_bus},
@@ -382,7 +382,7 @@ def test_a_session_logs_every_injection(tmp_path, virtual_bus):
 def test_faults_in_a_plant_child_process_over_vcan(tmp_path, vcan_channel):
     """The plant as its own process: its faults arrive in its JSON spec, its records come
     back through a file; a kill is a SIGKILL of that process."""
-    from harness.analyze import open_log
+    from harness.log.analyze import open_log
     from harness.session import Session
 
     cfg = Config().with_overrides(task={"T": 0.1}, method={"max_trials": 2},
@@ -406,7 +406,7 @@ def test_faults_in_a_plant_child_process_over_vcan(tmp_path, vcan_channel):
 
 
 def test_a_resumed_session_counts_fault_trials_from_the_logs_first(tmp_path, virtual_bus):
-    from harness.analyze import open_log
+    from harness.log.analyze import open_log
     from harness.session import Session
 
     cfg = Config().with_overrides(task={"T": 0.1}, method={"max_trials": 2}, wire={"bus": virtual_bus},

@@ -12,7 +12,7 @@ import can
 import numpy as np
 import pytest
 
-from harness.analyze import export, open_log, summarize
+from harness.log.analyze import export, open_log, summarize
 from harness.config import Config, load
 from harness.session import Session
 from plants.errors import UserError

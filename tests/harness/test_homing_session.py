@@ -7,10 +7,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from can_bridge import codec
-from can_bridge.settings import TimingSetting, WireSettings
+from can_bridge.wire import codec
+from can_bridge.wire.settings import TimingSetting, WireSettings
 from controller.homing import COUNT
-from harness.analyze import open_log
+from harness.log.analyze import open_log
 from harness.config import Config
 from harness.session import Session
 from plants.errors import UserError
@@ -87,7 +87,7 @@ def test_an_arm_that_cannot_be_moved_aborts_homing_within_its_timeout(tmp_path):
 
 
 def _frames(log):
-    from harness.log_channels import frame_dicts
+    from harness.log.channels import frame_dicts
     return frame_dicts(log.frames())
 
 

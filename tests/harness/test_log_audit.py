@@ -15,11 +15,11 @@ import can
 import jsonschema
 import pytest
 
-from can_bridge import codec, od
-from harness.analyze import open_log
+from can_bridge.wire import codec, od
+from harness.log.analyze import open_log
 from harness.config import Config
-from harness.log_channels import TOPICS, message_class
-from harness.mcap_log import SCHEMAS
+from harness.log.channels import TOPICS, message_class
+from harness.log.writer import SCHEMAS
 from google.protobuf.unknown_fields import UnknownFieldSet
 from harness.session import Session
 

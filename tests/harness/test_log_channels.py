@@ -1,4 +1,4 @@
-"""The bulk protobuf encoding of the per-step channels (harness.log_channels) against the
+"""The bulk protobuf encoding of the per-step channels (harness.log.channels) against the
 protobuf library itself: what we encode, protobuf decodes to the same values; what
 protobuf encodes (any field order, defaults omitted), we decode to the same values."""
 from __future__ import annotations
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from harness.log_channels import (FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, FLAG_TX, MAX_BATCH,
+from harness.log.channels import (FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, FLAG_TX, MAX_BATCH,
                                   decode_fixed, decode_frames, encode_fixed, encode_frames,
                                   frame_batches, frame_records, layout, message_class,
                                   message_trial, pack_frame)

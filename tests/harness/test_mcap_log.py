@@ -1,4 +1,4 @@
-"""The session log writer (harness.mcap_log.McapLog) without a session: every trial is on
+"""The session log writer (harness.log.writer.McapLog) without a session: every trial is on
 disk when flush() returns, also after kill -9, and a write error (file-size limit, full
 disk) is a one-line UserError from flush()/close(), never a hang, with the trials flushed
 before it still readable.
@@ -23,8 +23,8 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:          # the child processes run this file as a script
     sys.path.insert(0, str(ROOT))
 
-from harness.analyze import open_log  # noqa: E402
-from harness.mcap_log import McapLog, stamp  # noqa: E402
+from harness.log.analyze import open_log  # noqa: E402
+from harness.log.writer import McapLog, stamp  # noqa: E402
 from plants.errors import UserError  # noqa: E402
 
 CONFIG = "[task]\nT = 0.02\n"

@@ -15,10 +15,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from can_bridge.record import MissReason, RunRecord
+from can_bridge.wire.record import MissReason, RunRecord
 from can_bridge.rig import open_rig, rig_for
-from can_bridge.settings import WireSettings
-from harness.analyze import open_log, summarize
+from can_bridge.wire.settings import WireSettings
+from harness.log.analyze import open_log, summarize
 from harness.config import Config
 from harness.session import Session, too_many_missed
 from harness.trial import TrialData

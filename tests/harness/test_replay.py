@@ -7,9 +7,9 @@ import threading
 import numpy as np
 import pytest
 
-from can_bridge import codec
-from harness.analyze import open_log
-from harness.log_channels import decode_frames, encode_frames, frame_tuples, message_trial
+from can_bridge.wire import codec
+from harness.log.analyze import open_log
+from harness.log.channels import decode_frames, encode_frames, frame_tuples, message_trial
 from harness.cli import main
 from harness.config import Config
 from harness.replay import ScaledPolicy, replay, play_onto
@@ -64,7 +64,7 @@ def test_an_aborted_trial_replays_to_the_same_abort(logs):
 def test_changed_inputs_diverge_where_they_were_changed(logs, tmp_path):
     """The replay feeds the logged frames: move one encoder reading of the log by 100 counts
     and the setpoint answering it changes."""
-    from harness.mcap_log import McapLog
+    from harness.log.writer import McapLog
     log = open_log(logs[0])
     out = McapLog(tmp_path / "moved.mcap", log.metadata["config"]["toml"], {"k": "v"})
     syncs = -1
@@ -95,7 +95,7 @@ def test_the_command(logs, capsys):
 
 
 def test_onto_a_bus_plays_the_controllers_frames_in_order(logs, virtual_bus):
-    from can_bridge.bus import open_bus
+    from can_bridge.wire.bus import open_bus
     listener = open_bus(virtual_bus)
     got, stop = [], threading.Event()
 

@@ -6,8 +6,8 @@ import xml.etree.ElementTree as ET
 
 import pytest
 
-from harness.analyze import open_log
-from harness.log_channels import decode_frames, encode_frames, frame_tuples, message_trial
+from harness.log.analyze import open_log
+from harness.log.channels import decode_frames, encode_frames, frame_tuples, message_trial
 from harness.cli import main
 from harness.testing import SUITE, collect, load_scenario, scenario_from_dict
 from harness.verdicts import ERROR, FAIL, PASS, EXPECTATIONS, judge, parse_expectation
@@ -164,7 +164,7 @@ def test_a_cut_log_is_not_readable(suite_run, tmp_path):
 
 
 def test_a_log_missing_frames_fails_all_frames_logged(suite_run, tmp_path):
-    from harness.mcap_log import McapLog
+    from harness.log.writer import McapLog
     tmp, _ = suite_run
     log = open_log(tmp / "logs" / "aborts.mcap")
     out = McapLog(tmp_path / "holes.mcap", log.metadata["config"]["toml"], {"k": "v"})

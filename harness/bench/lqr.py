@@ -3,7 +3,7 @@
 - `lqr`: Fig. 1 of the paper (Section V): cost error of FF, FB, MPC(20), MPC(1) and HIL-OC
   against the directly solved optimum of the cLQR, over the model error s.
 - `timing`: the online step and the offline sweep of HIL-OC, and one MPC(20) step.
-- `arm` (harness.arm_bench): Section VI on the FMU plant.
+- `arm` (harness.bench.arm): Section VI on the FMU plant.
 """
 from __future__ import annotations
 
@@ -333,7 +333,7 @@ def cmd_bench_lqr(args) -> int:
         if args.json:
             write_json(args.json, result, stdout, default=float)
         if args.plot:
-            from harness.arm_bench import trials_plot_path
+            from harness.bench.arm import trials_plot_path
             plot_lqr(result, str(output_file(args.plot)))
             plot_lqr_trials(result, trials_plot_path(str(output_file(args.plot))))
             print(f"wrote {args.plot} and {trials_plot_path(args.plot)}")

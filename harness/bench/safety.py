@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from can_bridge import codec
+from can_bridge.wire import codec
 
 SCENARIOS = ("plant-killed", "controller-killed", "controller-stopped", "rogue-torque",
              "encoder-invalid", "sync-lost")
@@ -31,7 +31,7 @@ class Observer:
     """Every frame on the bus with its kernel receive time (CLOCK_REALTIME)."""
 
     def __init__(self, bus: str):
-        from can_bridge.bus import open_bus
+        from can_bridge.wire.bus import open_bus
         self.bus = open_bus(bus, rcvbuf=1 << 24)   # a slow reader must lose nothing
         self.frames: list[tuple[float, int, bytes]] = []
         self._stop = threading.Event()
@@ -87,7 +87,7 @@ def _plant(bus: str, **kw):
 
 def _controller_child(bus: str, timing: str, stall_at: int | None = None,
                       sync: str = "auto") -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "harness.safety_bench", "child", "--bus", bus, "--timing", timing,
+    cmd = [sys.executable, "-m", "harness.bench.safety", "child", "--bus", bus, "--timing", timing,
            "--sync", sync]
     if stall_at is not None:
         cmd += ["--stall-at", str(stall_at)]
@@ -97,7 +97,7 @@ def _controller_child(bus: str, timing: str, stall_at: int | None = None,
 def _rig(bus: str, timing: str, **plant_options):
     """A controller in this process against a plant process it starts (rig.proc)."""
     from can_bridge.rig import RigSpec, open_rig
-    from can_bridge.settings import WireSettings
+    from can_bridge.wire.settings import WireSettings
     from plants.params import X0
     rpdo = plant_options.pop("rpdo_timeout", 10)
     return open_rig(RigSpec(wire=WireSettings(bus=bus, timing=timing), period=1e-3, x0=X0,
@@ -179,7 +179,7 @@ def _rogue(bus: str) -> float:
     """A third node: max torque 0x6072 up over SDO, then its own setpoints, in a thread."""
     import can
     import struct
-    from can_bridge.bus import parse_spec
+    from can_bridge.wire.bus import parse_spec
     spec = parse_spec(bus)
     rogue = can.Bus(interface=spec.interface, channel=spec.channel, **spec.kwargs)
     sdo = bytes([0x2B, 0x72, 0x60, 0]) + struct.pack("<H", 30000) + b"\0\0"
@@ -201,7 +201,7 @@ def _rogue(bus: str) -> float:
 def child(args) -> int:
     """The controller as its own process, for the faults that hit it."""
     from can_bridge.rig import RigSpec, open_rig
-    from can_bridge.settings import WireSettings
+    from can_bridge.wire.settings import WireSettings
     from plants.params import X0
     rig = open_rig(RigSpec(wire=WireSettings(bus=args.bus, timing=args.timing, start_plant=False,
                                              sync=args.sync),

@@ -75,7 +75,7 @@ def policy_alone(config, log, k: int, rounds: int = 3) -> dict:
 
 
 def run(config, out_dir: Path, keep: bool = False) -> dict:
-    from harness.analyze import open_log
+    from harness.log.analyze import open_log
     from harness.session import Session
 
     from plants.errors import UserError

@@ -14,7 +14,7 @@ metadata and attachments are written and fsynced before the constructor returns.
 error (disk full, file-size limit) stops all further writing, so the file keeps a clean
 prefix, and is raised by the next flush or `close()` as a one-line UserError.
 
-Channels. Per step and per frame, protobuf (harness.log_channels: encoded in bulk per trial,
+Channels. Per step and per frame, protobuf (harness.log.channels: encoded in bulk per trial,
 schema = the FileDescriptorSet, Foxglove-readable):
   /can/frames         every CAN frame, both directions, batched per SYNC cycle: time (one
                       clock: time.time_ns when the frame passed the controller's tap), id,
@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from harness.log_channels import (PACKAGE, TOPICS as BINARY_TOPICS, encode_fixed, encode_frames,
+from harness.log.channels import (PACKAGE, TOPICS as BINARY_TOPICS, encode_fixed, encode_frames,
                                   file_descriptor_set)
 from plants.errors import UserError
 
@@ -312,7 +312,7 @@ class McapLog:
 # the writer process: its first item names the import path, so it imports this module
 # as its parent does (an editable install, a test's sys.path)
 _BOOT = ("import pickle, sys; item = pickle.load(sys.stdin.buffer); sys.path[:0] = item[1]; "
-         "from harness.mcap_log import writer_main; writer_main(item)")
+         "from harness.log.writer import writer_main; writer_main(item)")
 
 
 def writer_main(start: tuple) -> None:

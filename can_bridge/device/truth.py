@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from can_bridge import codec
+from can_bridge.wire import codec
 
 
 class TruthRecorder:

@@ -21,7 +21,7 @@ non-finite output, a missing / invalid / stale-only encoder reading (beyond
 in the safe state (RPDO controlword 0x0000 "disable voltage" with zero torque, then the
 same over SDO) and is recorded in the returned RunRecord (`aborted`, `abort_reason`);
 policy and measurement problems return the record, anything else is re-raised. The loop
-itself is `can_bridge.sync_loop`; the CiA 402 walk is `can_bridge.cia402_master`.
+itself is `can_bridge.master.sync_loop`; the CiA 402 walk is `can_bridge.master.cia402_master`.
 
 Timing (`timing`):
 
@@ -30,7 +30,7 @@ Timing (`timing`):
             deterministic; a plant that does not answer within `measure_timeout` aborts.
   realtime  on SocketCAN (`sync` auto or kernel) the kernel's broadcast manager sends SYNC
             every period and each step is timed from its SYNC's kernel timestamp, its
-            deadline one interval later (`can_bridge.kernel_sync`; the loop polls for
+            deadline one interval later (`can_bridge.master.kernel_sync`; the loop polls for
             SYNC while `spin` > 0). Elsewhere (or `sync` = loop) SYNC j leaves at t0 + j T
             on the monotonic clock (sleep, then spin the last `spin` s), the deadline of
             its answer is t0 + (j+1) T. Either way, a policy that returns after the
@@ -47,7 +47,7 @@ Timing (`timing`):
 Sensing (`sensing`):
 
   encoders  (default) AS5045 counts, unwrapped (Unwrapper, hint = x0_hint), velocity from
-            the configured estimator (`can_bridge.estimator`, default alpha-beta 50 Hz).
+            the configured estimator (`can_bridge.master.estimator`, default alpha-beta 50 Hz).
   ideal     the FMU's exact q, qd from the bench truth frames (float32; bench only: a real
             robot has no such frames). Encoder readings are still decoded and recorded.
 
@@ -80,19 +80,21 @@ from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
-from can_bridge import cia402_master, codec, conformance, kernel_sync, od
-from can_bridge.bus import FrameHook
-from can_bridge.cia402 import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_SHUTDOWN, MODE_CST,
+from can_bridge.master import cia402_master, conformance, kernel_sync
+
+from can_bridge.wire import codec, od
+from can_bridge.wire.bus import FrameHook
+from can_bridge.device.cia402 import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_SHUTDOWN, MODE_CST,
                                State, state_from_statusword)
-from can_bridge.cia402_master import DriveError
-from can_bridge.estimator import Unwrapper, make_estimator
-from can_bridge.node import CanNode
+from can_bridge.master.cia402_master import DriveError
+from can_bridge.master.estimator import Unwrapper, make_estimator
+from can_bridge.wire.node import CanNode
 from can_bridge import host
 from can_bridge.host import thread_scheduling
-from can_bridge.record import RunRecord
-from can_bridge.settings import (EstimatorName, RxPath, Scheduling, Sensing, SetpointTiming,
+from can_bridge.wire.record import RunRecord
+from can_bridge.wire.settings import (EstimatorName, RxPath, Scheduling, Sensing, SetpointTiming,
                                  SyncSource, Timing)
-from can_bridge.sync_loop import Abort, run_loop
+from can_bridge.master.sync_loop import Abort, run_loop
 from plants.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -112,7 +114,7 @@ def _enum(enum, value, what: str):
 def _whose(rec: RunRecord, code: Optional[int], rpdo_timeout: int, period: float) -> str:
     """A drive's watchdog fault, explained from the run's own record: whose lateness starved
     it (the controller's misses, its SYNC's gaps) or that the controller was on time."""
-    from can_bridge.record import MissReason
+    from can_bridge.wire.record import MissReason
     j = int(np.count_nonzero(np.isfinite(rec.t_sync))) - 1    # the step of the abort
     if code == codec.EMCY_RPDO_TIMEOUT:
         lo = max(0, j - rpdo_timeout - 2)
@@ -142,7 +144,7 @@ def _whose(rec: RunRecord, code: Optional[int], rpdo_timeout: int, period: float
 
 class ControllerNode(CanNode):
     """The controller's end (see the module docstring). `bus` is a spec for
-    `can_bridge.bus.open_bus` ("virtual", "socketcan:vcan0", "pcan:PCAN_USBBUS1", ...)."""
+    `can_bridge.wire.bus.open_bus` ("virtual", "socketcan:vcan0", "pcan:PCAN_USBBUS1", ...)."""
 
     def __init__(self, bus: str = "virtual", *, period: float = 1e-3,
                  timing: str | Timing = Timing.LOCKSTEP,
@@ -202,7 +204,7 @@ class ControllerNode(CanNode):
         self.rpdo_timeout = rpdo_timeout     # the drives': how long one may hold a setpoint
         self.sync_trim = float(sync_trim)
         self.rcvbuf = rcvbuf
-        self._ksync = None          # can_bridge.kernel_sync.KernelSync, opened on first use
+        self._ksync = None          # can_bridge.master.kernel_sync.KernelSync, opened on first use
         self.loop_heartbeat = 0.0   # s: the loop sends the master heartbeat this often (_quiet)
         self._heartbeat = None      # the master heartbeat's cyclic send task
         self.has_bench = False
@@ -574,7 +576,7 @@ class ControllerNode(CanNode):
         # ours only where the kernel sends it: a send from this process is logged as it leaves
         periodic = codec.HEARTBEAT_IDS + (() if threaded else (codec.MASTER_HEARTBEAT_ID,))
         if on:
-            from can_bridge.kernel_sync import STREAM_IDS
+            from can_bridge.master.kernel_sync import STREAM_IDS
             self.refilter(self.hot_ids + periodic + (STREAM_IDS if kernel else ()),
                           sdo + codec.EMCY_IDS)
         else:
@@ -588,8 +590,8 @@ class ControllerNode(CanNode):
                 task.start()
 
     def _kernel_capable(self) -> bool:
-        from can_bridge.kernel_sync import bcm_available
-        from can_bridge.ports import SocketcanPort
+        from can_bridge.master.kernel_sync import bcm_available
+        from can_bridge.wire.ports import SocketcanPort
         return isinstance(self.port, SocketcanPort) and bcm_available()
 
     def _kernel_sync(self):
@@ -597,7 +599,7 @@ class ControllerNode(CanNode):
         if self.sync == SyncSource.LOOP or not self._kernel_capable():
             return None
         if self._ksync is None:
-            from can_bridge.kernel_sync import KernelSync
+            from can_bridge.master.kernel_sync import KernelSync
             self._ksync = KernelSync(self.spec, self.period, self.sync_trim, self.rcvbuf,
                                      self.measure_timeout, poll=self.spin > 0)
         return self._ksync

@@ -5,7 +5,7 @@ import random
 from dataclasses import dataclass
 from typing import Callable, Optional, Sequence
 
-from can_bridge import codec
+from can_bridge.wire import codec
 
 
 @dataclass

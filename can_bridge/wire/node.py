@@ -14,9 +14,9 @@ from typing import Iterable, Optional
 
 import can
 
-from can_bridge import bus as canbus
-from can_bridge.bus import FrameHook
-from can_bridge.ports import make_port
+from can_bridge.wire import bus as canbus
+from can_bridge.wire.bus import FrameHook
+from can_bridge.wire.ports import make_port
 
 
 class FrameTap(can.Listener):

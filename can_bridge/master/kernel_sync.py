@@ -38,10 +38,10 @@ from typing import Optional
 
 import can
 
-from can_bridge import bus as canbus
-from can_bridge import codec
-from can_bridge.record import MissReason
-from can_bridge.sync_loop import Abort
+from can_bridge.wire import bus as canbus
+from can_bridge.wire import codec
+from can_bridge.wire.record import MissReason
+from can_bridge.master.sync_loop import Abort
 
 _RPDO = {fid: k for k, fid in enumerate(codec.DRIVE_RPDO_IDS)}
 STREAM_IDS = (codec.SYNC_ID,) + codec.DRIVE_RPDO_IDS   # what the hot socket adds for a run

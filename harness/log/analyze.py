@@ -4,7 +4,7 @@ and export of the CAN traffic through python-can's writers.
 A log is read record by record in file order (mcap's StreamReader), never through its
 summary section, so a file cut at any byte (kill -9, power loss, full disk) gives every
 record before the cut: the metadata and attachments at its start, and every chunk that
-was wholly written (each trial ends with one, see harness/mcap_log.py). Reading stops at
+was wholly written (each trial ends with one, see harness/log/writer.py). Reading stops at
 the first incomplete or corrupt record; `Log.truncated` and `Log.recovered` say so.
 """
 from __future__ import annotations
@@ -22,7 +22,7 @@ import numpy as np
 from mcap.exceptions import EndOfFile
 from mcap.opcode import Opcode
 
-from harness.log_channels import (FLAG_ERROR, FLAG_TX, FRAME_DTYPE, TOPICS as BINARY, decode_fixed,
+from harness.log.channels import (FLAG_ERROR, FLAG_TX, FRAME_DTYPE, TOPICS as BINARY, decode_fixed,
                                   decode_frames, frame_dicts)
 from plants.errors import UserError
 
@@ -33,7 +33,7 @@ STEP_TOPIC, TRUTH_TOPIC, FRAMES_TOPIC = "/controller/step", "/plant/truth", "/ca
 @dataclass
 class Log:
     """A session log read in one streaming pass: the JSON topics as messages, the steps and
-    the ground truth as arrays per trial (rows of harness.log_channels' layouts), the CAN
+    the ground truth as arrays per trial (rows of harness.log.channels' layouts), the CAN
     frames only counted; `frames()` streams them again on demand, so memory grows with the
     steps (~1 MB a trial), not with the frames."""
 

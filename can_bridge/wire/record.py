@@ -8,7 +8,7 @@ from typing import Optional
 
 import numpy as np
 
-from can_bridge.settings import Sensing, Timing
+from can_bridge.wire.settings import Sensing, Timing
 
 
 class MissReason(IntEnum):

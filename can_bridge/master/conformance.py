@@ -18,8 +18,8 @@ from __future__ import annotations
 
 from typing import Callable, Iterable, NamedTuple
 
-from can_bridge import codec, od
-from can_bridge.cia402_master import DriveError
+from can_bridge.wire import codec, od
+from can_bridge.master.cia402_master import DriveError
 
 Read = Callable[..., int]   # ControllerNode.sdo_read(node, index, sub, fmt=...)
 

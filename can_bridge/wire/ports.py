@@ -25,7 +25,7 @@ from typing import Optional
 
 import can
 
-from can_bridge.bus import (CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG, ERROR_FRAME, FrameHook,
+from can_bridge.wire.bus import (CAN_EFF_FLAG, CAN_ERR_FLAG, CAN_RTR_FLAG, ERROR_FRAME, FrameHook,
                             VirtualBus)
 
 _CAN_FRAME = struct.Struct("=IB3x8s")

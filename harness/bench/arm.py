@@ -15,7 +15,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from harness.bench import Progress
+from harness.bench.lqr import Progress
 from harness.config import Config
 from harness.session import Session
 
@@ -61,7 +61,7 @@ def _run(cfg: Config) -> dict:
 
     session = _KeepMethod(cfg, out=lambda *_: None)
     res = session.run()
-    from harness.analyze import open_log
+    from harness.log.analyze import open_log
     log = open_log(res.path)
     rows = [t["summary"] for t in log.trials() if t["summary"]]
     accepted = [r for r in rows if r["accepted"]]

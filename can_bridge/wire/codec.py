@@ -1,6 +1,6 @@
 """Frames of the arm bus: identifiers, scaling and a struct-based codec.
 
-`arm.dbc` in this folder is the reference description of every frame; this module is
+`can_bridge/arm.dbc` is the reference description of every frame; this module is
 the hot path (struct packs and unpacks a 4-byte PDO in ~0.1-0.3 us, cantools in
 ~1-4 us). `tests/test_can_codec.py` checks every function here against the DBC
 through cantools, on fixed and on hypothesis-random values.

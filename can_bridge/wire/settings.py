@@ -37,7 +37,7 @@ class SetpointTiming(StrEnum):
 
 
 class EstimatorName(StrEnum):
-    """Velocity estimators of can_bridge.estimator."""
+    """Velocity estimators of can_bridge.master.estimator."""
     ALPHA_BETA = "alpha-beta"
     LOWPASS = "lowpass"
     DIFF = "diff"

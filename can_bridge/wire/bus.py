@@ -22,7 +22,7 @@ filters (CAN_RAW_FILTER) so a socket never wakes for frames it does not use; on 
 virtual bus the sender delivers only to buses whose filters accept the frame (the same
 effect in-process); other interfaces apply them in hardware or in python-can.
 
-The per-node hot path on these buses is `can_bridge.ports`.
+The per-node hot path on these buses is `can_bridge.wire.ports`.
 """
 from __future__ import annotations
 

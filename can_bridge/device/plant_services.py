@@ -2,7 +2,7 @@
 
 A mixin of `plant_node.PlantNode` (it uses the node's lock, drives, bench state and
 `reset`): canopen calls these from its notifier thread. The object dictionary itself is
-`can_bridge.od`; what a read returns live (statusword, torque actual, FMU time, PDO
+`can_bridge.wire.od`; what a read returns live (statusword, torque actual, FMU time, PDO
 parameters, error history, ...) and what a write does (controlword, mode, remapping,
 bench commands) is here.
 
@@ -28,10 +28,10 @@ import struct
 
 import numpy as np
 
-from can_bridge import codec
-from can_bridge import od as objects   # "od" is the name canopen gives its callback argument
-from can_bridge.cia402 import State
-from can_bridge.settings import SetpointTiming
+from can_bridge.wire import codec
+from can_bridge.wire import od as objects   # "od" is the name canopen gives its callback argument
+from can_bridge.device.cia402 import State
+from can_bridge.wire.settings import SetpointTiming
 
 _PDO_OBJECTS = (objects.RPDO1_COMMUNICATION, objects.RPDO1_MAPPING,
                 objects.TPDO1_COMMUNICATION, objects.TPDO1_MAPPING)

@@ -50,12 +50,12 @@ import numpy as np
 
 from collections import deque
 
-from can_bridge import codec
-from can_bridge.bus import ERROR_FRAME
-from can_bridge.cia402 import (CW_ENABLE_OPERATION, SW_INTERNAL_LIMIT, is_fault,
+from can_bridge.wire import codec
+from can_bridge.wire.bus import ERROR_FRAME
+from can_bridge.device.cia402 import (CW_ENABLE_OPERATION, SW_INTERNAL_LIMIT, is_fault,
                                is_operation_enabled)
-from can_bridge.record import MissReason, RunRecord
-from can_bridge.settings import Sensing, Timing
+from can_bridge.wire.record import MissReason, RunRecord
+from can_bridge.wire.settings import Sensing, Timing
 from plants.params import TORQUE_LIMIT
 
 
@@ -111,7 +111,7 @@ def _ms(s: float) -> str:
 def run_loop(node, policy, n: int, timing: Timing, rec: RunRecord, est, unwrap, cnt: dict,
              sync=None, until=None, start_check=None) -> None:
     """The loop (see the module docstring); `node` is the ControllerNode (settings, port).
-    `sync`: real time with SYNC from the kernel (can_bridge.kernel_sync.KernelSync, started):
+    `sync`: real time with SYNC from the kernel (can_bridge.master.kernel_sync.KernelSync, started):
     each step waits for its SYNC on the wire, setpoints go through it. `until(j, x)`: True
     ends the run after measuring x_j (homing); `start_check(x0)`: a message refuses the
     measured start (the run aborts before any torque is commanded)."""

@@ -9,8 +9,8 @@ import struct
 import time
 from typing import Callable, Iterable
 
-from can_bridge import od
-from can_bridge.cia402 import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_FAULT_RESET,
+from can_bridge.wire import od
+from can_bridge.device.cia402 import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_FAULT_RESET,
                                CW_SHUTDOWN, CW_SWITCH_ON, MODE_CST, State,
                                state_from_statusword)
 from plants.errors import UserError

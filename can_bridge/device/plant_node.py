@@ -94,18 +94,19 @@ from typing import Any, Callable, NamedTuple, Optional, Protocol, Sequence
 
 import numpy as np
 
-from can_bridge import bus as canbus
-from can_bridge import codec
-from can_bridge import od as objects   # "od" is the name canopen gives its callback argument
-from can_bridge.cia402 import Drive402, State
-from can_bridge.encoders import Encoders
-from can_bridge.node import CanNode
-from can_bridge.plant_services import PdoChannel, PlantServices
-from can_bridge.settings import AnswerOrder, SetpointTiming
+from can_bridge.wire import bus as canbus
+from can_bridge.wire import codec
+from can_bridge.wire import od as objects   # "od" is the name canopen gives its callback argument
+from can_bridge.device.cia402 import Drive402, State
+from can_bridge.device.encoders import Encoders
+from can_bridge.wire.node import CanNode
+from can_bridge.device.plant_services import PdoChannel, PlantServices
+from can_bridge.wire.settings import AnswerOrder, SetpointTiming
 from plants.errors import UserError
 
 log = logging.getLogger(__name__)
 
+RCVBUF = 1 << 20   # bytes per SocketCAN socket (see __init__)
 _POLL = 0.05   # s: longest hot-loop receive timeout (stop() latency)
 
 
@@ -257,10 +258,12 @@ class PlantNode(PlantServices, CanNode):
         svc_ids = ((codec.NMT_ID,)   # every node has an SDO server
                    + tuple(codec.SDO_RX_BASE + n for n in codec.ALL_NODES))
         try:
-            super().__init__(bus, hot_ids, svc_ids, on_frame)
+            # 1 MiB receive buffers: a stand-in that is not scheduled for a while (the UML
+            # guest pauses for 0.3 s) answers its queued SYNCs late instead of losing them
+            super().__init__(bus, hot_ids, svc_ids, on_frame, rcvbuf=RCVBUF)
             if paced:   # wakes for SYNC only (see the module docstring)
-                from can_bridge.ports import PacedPort, SocketcanPort, make_port
-                self._data_bus = canbus.open_bus(self.spec, data_ids)
+                from can_bridge.wire.ports import PacedPort, SocketcanPort, make_port
+                self._data_bus = canbus.open_bus(self.spec, data_ids, rcvbuf=RCVBUF)
                 data = make_port(self._data_bus)
                 if isinstance(self.port, SocketcanPort) and isinstance(data, SocketcanPort):
                     self.port = PacedPort(self.port, data, on_frame)

@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 from typing import Optional, Sequence
 
-from can_bridge.codec import COUNT, COUNTS_PER_REV
+from can_bridge.wire.codec import COUNT, COUNTS_PER_REV
 
 TWO_PI = 2.0 * math.pi
 HALF = COUNTS_PER_REV // 2
