@@ -49,6 +49,7 @@ import numpy as np
 from scipy.linalg import lapack
 
 from controller.boxqp import BoxQP, make_pd
+from controller.learning import default_learner
 from controller.method import Hessian, TrialOutcome
 from controller.step_policy import AlphaPolicy, Report, StopRule, make_policy
 from controller.sweep import Linearization, SweepData, floor_eigenvalues
@@ -410,7 +411,6 @@ class HILOC:
         self._policy = None
         self._prepared = -1          # the trial whose sweep and step are ready
         if learner is None and self.settings.learns:
-            from controller.learning import default_learner
             learner = default_learner(problem, model, self.settings)
         self.learner = learner     # given: used whatever `learning` says
         self.model_reports: list[dict] = []    # per trial, with learning: controller.learning

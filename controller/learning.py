@@ -22,7 +22,7 @@ dict per trial (the session's `/model/params` channel).
   weighted per joint by the residual's spread. The estimate maps back to the parameter
   table (`base_to_params`: masses and lengths stay at the prior's, the COMs, link and
   rotor inertias, friction and cables carry the estimate), so a learned model is a set of
-  [model] parameter overrides (`save_params_file`, `load_params_file`).
+  [model] parameter overrides (plants.params_file).
 - `LinearLearner` (Section V): [Ad Bd] by least squares on x_{k+1} = Ad x_k + Bd u_k,
   regularised toward the model's; the continuous (A, B) by the matrix logarithm, and,
   given `rebuild(system) -> (problem, model)`, the controller's problem rebuilt with the
@@ -30,7 +30,6 @@ dict per trial (the session's `/model/params` channel).
 """
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -39,11 +38,11 @@ from scipy.linalg import logm
 from scipy.optimize import lsq_linear
 from scipy.signal import butter, sosfiltfilt
 
+from controller.problem import ArmDiscreteModel, LinearModel
 from plants.arm import BASE_NAMES, ArmModel
-from plants.params import PARAMETER_NAMES, ArmParams
-
-FORMAT = "hil-oc model parameters"
-VERSION = 1
+from plants.lti import LTISystem
+from plants.params import ArmParams
+from plants.params_file import save_params_file
 
 # The parameters the arm learner estimates (BASE_NAMES without kq: q_rest stays the prior's).
 ARM_THETA = BASE_NAMES[:16]
@@ -55,47 +54,6 @@ ZERO_SCALES = {"visc": 0.01, "tau_c": 0.01, "k": 0.01}
 # turns Coulomb friction into viscous
 V_C_SPAN = 4.0
 V_C_POINTS = 9
-
-
-# ---- files -------------------------------------------------------------------------
-
-def save_params_file(path: str | Path, overrides: dict, **info) -> None:
-    """A learned model as a small JSON file: {"format", "version", "params": {NAME: value}}
-    plus `info` (std, residual, trials; informative, not read back)."""
-    unknown = sorted(set(overrides) - set(PARAMETER_NAMES))
-    if unknown:
-        raise ValueError(f"params file: unknown arm parameter {unknown[0]!r}")
-    body = {"format": FORMAT, "version": VERSION,
-            "params": {k: float(v) for k, v in overrides.items()}, **info}
-    Path(path).write_text(json.dumps(body, indent=1, sort_keys=False, default=float) + "\n")
-
-
-def load_params_file(path: str | Path) -> dict[str, float]:
-    """The parameter overrides of a learned-model file, {NAME: value}; ValueError naming the
-    file and what is wrong otherwise. Semantics: applied on top of the [model] preset,
-    before the [model] params table (explicit overrides win)."""
-    p = Path(path)
-    try:
-        body = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"params file {p}: not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"params file {p}: not a JSON file ({exc})") from None
-    if not isinstance(body, dict) or body.get("format") != FORMAT:
-        raise ValueError(f"params file {p}: expected a {FORMAT!r} file")
-    if body.get("version") != VERSION:
-        raise ValueError(f"params file {p}: expected version {VERSION}, got {body.get('version')!r}")
-    params = body.get("params")
-    if not isinstance(params, dict):
-        raise ValueError(f"params file {p}: expected a 'params' table")
-    out = {}
-    for k, v in params.items():
-        if k not in PARAMETER_NAMES:
-            raise ValueError(f"params file {p}: unknown arm parameter {k!r}")
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise ValueError(f"params file {p}: parameter {k}: expected a finite number, got {v!r}")
-        out[k] = float(v)
-    return out
 
 
 # ---- the arm --------------------------------------------------------------------------
@@ -195,8 +153,6 @@ class ArmLearner:
 
     def __init__(self, problem, model, prior_scale: float = 1.0, cutoff: float | None = None,
                  fit_v_c: bool = True):
-        from controller.problem import ArmDiscreteModel
-
         self.problem, self.prior_model = None, model      # the arm's cost does not depend on it
         self.dt, self.substeps = model.dt, model.substeps
         self.prior: ArmParams = model.model.params
@@ -342,8 +298,6 @@ class LinearLearner:
     """[Ad Bd] from x_{k+1} = Ad x_k + Bd u_k, regularised toward the model's (module docstring)."""
 
     def __init__(self, problem, model, dt: float | None = None, rebuild=None, prior_scale: float = 1.0):
-        from controller.problem import LinearModel
-
         self.Ad0, self.Bd0 = np.array(model.Ad, float), np.array(model.Bd, float)
         self.n, self.m = self.Bd0.shape
         self.dt = problem.dt if dt is None else dt
@@ -404,7 +358,6 @@ class LinearLearner:
 
     def system(self):
         """The continuous-time (A, B) of the estimate (matrix logarithm of the ZOH map)."""
-        from plants.lti import LTISystem
 
         n, m = self.n, self.m
         M = np.eye(n + m)
@@ -418,8 +371,6 @@ class LinearLearner:
 
 def default_learner(problem, model, settings):
     """The learner for a model type (HILOC with `learning` and no learner given)."""
-    from controller.problem import ArmDiscreteModel, LinearModel
-
     if isinstance(model, ArmDiscreteModel):
         return ArmLearner(problem, model, prior_scale=settings.learn_prior)
     if isinstance(model, LinearModel):

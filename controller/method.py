@@ -23,13 +23,6 @@ class Hessian(StrEnum):
     LITERAL = "literal"
 
 
-class MethodName(StrEnum):
-    HILOC = "hiloc"
-    FF = "ff"
-    FB = "fb"
-    RTI = "rti"
-
-
 @dataclass
 class TrialOutcome:
     trial: int            # 0 is the initial trial with u^0

@@ -18,7 +18,8 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from plants.params import Q0, TORQUE_LIMIT
+from plants.arm import ArmModel
+from plants.params import NOMINAL, Q0, TORQUE_LIMIT
 
 OMEGA = 2 * math.pi * 2.5
 STEP = (0.1, -0.1, 0.1)
@@ -38,8 +39,6 @@ class PDStep:
         self.q0 = np.asarray(q0, dtype=float)
         self.q1 = self.q0 + np.asarray(step, dtype=float)
         if kp is None or kd is None:
-            from plants.arm import ArmModel
-            from plants.params import NOMINAL
             m0 = ArmModel(NOMINAL).mass_matrix(np.asarray(Q0, dtype=float))
         self.kp = np.asarray(m0 * omega ** 2 if kp is None else kp, dtype=float)
         self.kd = np.asarray(m0 * 2 * omega if kd is None else kd, dtype=float)

@@ -23,6 +23,7 @@ from plants.arm import ArmModel
 from plants.fields import Settings, SettingError, choice, flag, number, table, text, vector
 from plants.lti import LTISystem
 from plants.params import NOMINAL, PRESETS, TORQUE_LIMIT, X0, check_arm_overrides
+from plants.params_file import load_params_file
 
 
 def _finite(name: str, a: np.ndarray) -> np.ndarray:
@@ -407,13 +408,12 @@ class ModelSettings(Settings):
     preset: Preset = choice(Preset.NOMINAL)
     params: dict = table(check_arm_overrides)
     substeps: int = number(1, positive=True, integer=True)
-    params_file: str = text("")   # a learned model (controller.learning save): under `params`
+    params_file: str = text("")   # a learned model (plants.params_file): under `params`
 
     def check(self) -> None:
         # the range rules live in ArmParams: building the parameters here is the check
         learned = {}
         if self.params_file:
-            from controller.learning import load_params_file
             try:
                 learned = load_params_file(self.params_file)
             except ValueError as exc:

@@ -36,11 +36,14 @@ import re
 import sys
 import threading
 import time
-import tomllib
 import uuid
 
+from can_bridge.wire.bus import parse_spec
 from harness import campaign_report
-from harness.config import SECTIONS, Config, load
+from harness.config import SECTIONS, Config, load, parse_sets, read_toml
+from harness.methods import build_method, entry as method_entry
+from harness.outputs import Progress, file_errors, output_file
+from harness.session import Session
 from plants.errors import UserError
 
 DISTRIBUTIONS = ("uniform", "normal", "choice")
@@ -66,7 +69,7 @@ class Point:
     def row(self, outcome: dict) -> dict:
         """The results row: this point's identity (also over an older row of it), its outcome."""
         ident = {"point": self.name, "repeat": self.repeat, "sample": self.sample, **self.axes,
-                 "method": self.config.method.name.value}
+                 "method": self.config.method.name}
         return {**ident, "log": str(self.log), **{k: v for k, v in outcome.items() if k not in ident}}
 
 
@@ -187,14 +190,7 @@ def load_campaign(path: str | Path, root: str | Path | None = None, extra: dict 
     import numpy as np
 
     p = Path(path)
-    if not p.is_file():
-        raise UserError(f"campaign file not found: {p}")
-    try:
-        data = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"campaign {p}: not valid TOML ({exc})") from None
-    except UnicodeDecodeError:
-        raise UserError(f"campaign {p}: not a text file") from None
+    data = read_toml(p, "campaign file", "campaign")
     for table, body in data.items():
         if table not in ("campaign", "set", "grid", "sample"):
             raise UserError(f"campaign {p}: unknown table [{table}]; expected campaign, set, grid, sample")
@@ -289,8 +285,6 @@ def load_campaign(path: str | Path, root: str | Path | None = None, extra: dict 
 
 def rig_resource(bus: str) -> str | None:
     """The Dask resource of a real bus (`rig-socketcan-can0`); None for a virtual one."""
-    from can_bridge.wire.bus import parse_spec
-
     spec = parse_spec(bus)
     if spec.is_virtual:
         return None
@@ -299,8 +293,6 @@ def rig_resource(bus: str) -> str | None:
 
 def own_channel(cfg: Config, tag: str) -> Config:
     """cfg on a virtual channel of its own (virtual:campaign-<tag>); a real bus unchanged."""
-    from can_bridge.wire.bus import parse_spec
-
     spec = parse_spec(cfg.wire.bus)
     if not spec.is_virtual:
         return cfg
@@ -310,14 +302,11 @@ def own_channel(cfg: Config, tag: str) -> Config:
 
 def prepare_method(cfg: Config) -> None:
     """Fill the Algorithm 1 cache of cfg's method (one task per model, before its sessions)."""
-    from harness.session import build_method
     build_method(cfg, cfg.make_problem(), cfg.make_model(), Path(cfg.output.dir) / ".cache")
 
 
 def session_need(cfg: Config):
-    from controller.method import MethodName
-
-    if cfg.method.name == MethodName.HILOC:
+    if not method_entry(cfg.method.name).uses_alg1:
         return None
     d = cfg.as_dict()
     key = json.dumps([d["task"], d["model"], d["method"]["hessian"], d["method"]["alg1_max_iter"],
@@ -471,7 +460,6 @@ def _metrics(log: Path) -> dict:
 def run_point(task: dict) -> dict:
     """One point's session (a Dask task): its result row; a failure is recorded, not raised."""
     import logging
-    from harness.session import Session
 
     t0 = time.perf_counter()
     try:
@@ -548,7 +536,7 @@ def _run(camp, todo, rows, workers, scheduler, dashboard, stream) -> float:
         for r in sorted(rigs - have):
             print(f"campaign {camp.name}: no worker holds {r} yet; its points wait for one "
                   f"(dask worker ... --resources {r}=1)", file=stream, flush=True)
-        board = campaign_report.Board(camp.name, len(todo), stream)
+        board = Progress(len(todo), f"campaign {camp.name}", stream)
         topic = f"hil-campaign-{uuid.uuid4().hex[:8]}"
         client.subscribe_topic(topic, lambda event: board.started(event[1]))
         t0 = time.perf_counter()
@@ -571,7 +559,8 @@ def _run(camp, todo, rows, workers, scheduler, dashboard, stream) -> float:
                 row = p.row(outcome)
                 _write_json(p.result, row)
                 rows[p.name] = row
-                board.done(p.name, row)
+                board.step(f"{p.name} {row['method']} {row['status']} {row.get('wall_s', math.nan):.1f} s", p.name,
+                           row["status"] != "ok")
             return time.perf_counter() - t0
         except KeyboardInterrupt:
             client.cancel(futures)
@@ -597,3 +586,49 @@ def workers_of(args) -> int:
     if n < 0:
         raise UserError(f"--workers {n}: expected a positive number of worker processes")
     return n or os.cpu_count() or 1
+
+
+# ---- the command ---------------------------------------------------------------------------
+
+def cmd(args) -> int:
+    camp = load_campaign(args.file, args.out, parse_sets(args.set))
+    dashboard = None if args.dashboard == "off" else _port(args.dashboard)
+    if args.report:
+        output_file(str(Path(args.report) / "x"))   # its folder, before the sessions
+    if args.no_run:
+        rows = [p.row(r) for p in camp.points if (r := read_row(p)) is not None]
+        if not rows:
+            raise UserError(f"campaign {camp.name}: no results in {camp.folder} yet; run it without --no-run")
+    else:
+        rows = run_campaign(camp, workers=workers_of(args), scheduler=args.scheduler, fresh=args.fresh,
+                            retry_failed=args.retry_failed, dashboard=dashboard)
+    campaign_report.print_summary(rows, len(camp.points))
+    print(f"results: {camp.folder / 'results.csv'} (and results.parquet)")
+    if args.report:
+        for path in campaign_report.plot(rows, camp, args.report):
+            print(f"wrote {path}")
+    return 0
+
+
+def _port(text: str) -> int:
+    if not text.isdigit() or int(text) > 65535:
+        raise UserError(f"--dashboard {text!r}: expected a port number (0: any free one) or off")
+    return int(text)
+
+
+def register(sub) -> None:
+    c = sub.add_parser("campaign", help="many sessions in parallel over a grid of configurations (Dask)",
+                       description="Run every point of a campaign file as a logged session on Dask "
+                                   "distributed; one row per point in results.csv and results.parquet.")
+    c.add_argument("file", help="campaign .toml ([campaign], [set], [grid], [sample])")
+    add_engine_options(c)
+    c.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="override a field of every point, over the file's [set] (repeatable)")
+    c.add_argument("--out", metavar="DIR", help="folder of the campaigns (default: <output.dir>/campaigns)")
+    c.add_argument("--report", metavar="DIR", help="draw the cost distributions and trials-to-threshold plots")
+    c.add_argument("--no-run", action="store_true", help="only report the results there are")
+    c.add_argument("--fresh", action="store_true", help="run every point again, ignoring earlier results")
+    c.add_argument("--retry-failed", action="store_true", help="run the failed points again")
+    c.add_argument("--dashboard", default=str(DASHBOARD_PORT), metavar="PORT",
+                   help=f"the local cluster's dashboard port on 127.0.0.1 (default {DASHBOARD_PORT}; off)")
+    c.set_defaults(func=file_errors(cmd))

@@ -1,4 +1,4 @@
-"""What a campaign shows: the command `hil campaign`, its progress line, each point's numbers
+"""What a campaign shows: each point's numbers
 from its log, the results table (CSV, Parquet), a summary per method and the report's plots
 (`--report DIR`). The campaign file and the engine are harness.campaign."""
 from __future__ import annotations
@@ -8,74 +8,15 @@ import json
 import math
 import os
 from pathlib import Path
-import sys
-import threading
-import time
 
-from plants.errors import UserError
+from harness.log.analyze import open_log
+from harness.methods import label as method_label
 
 COLUMNS = ("point", "repeat", "sample")   # then the axes, then RESULT_COLUMNS
 RESULT_COLUMNS = ("method", "status", "error", "trials", "accepted", "rejected", "aborts", "best_cost",
                   "best_cost_true", "first_cost_true", "trials_to_90", "compute_p99_us", "session_s",
                   "wall_s", "worker", "log", "reason")
-LABELS = {"hiloc": "HIL-OC", "ff": "FF", "fb": "FB", "rti": "RTI"}
 
-
-class Board:
-    """done / running / failed / ETA on stderr: one line rewritten on a terminal, else one
-    flushed line per finished point."""
-
-    def __init__(self, name: str, total: int, stream=None):
-        self.name, self.total, self.stream = name, total, stream or sys.stderr
-        self.tty = self.stream.isatty()
-        self.t0 = time.monotonic()
-        self.running, self.finished, self.failed = set(), set(), 0
-        self.lock = threading.Lock()   # start events arrive on the client's event-loop thread
-
-    def line(self) -> str:
-        el = time.monotonic() - self.t0
-        n = len(self.finished)
-        eta = duration(el / n * (self.total - n)) if n else "?"
-        return (f"campaign {self.name}: {n}/{self.total} done, {len(self.running)} running, "
-                f"{self.failed} failed, {duration(el)} elapsed, eta {eta}")
-
-    def started(self, point: str) -> None:
-        with self.lock:
-            if point not in self.finished:
-                self.running.add(point)
-            if self.tty:
-                self._show("")
-
-    def done(self, point: str, row: dict) -> None:
-        with self.lock:
-            self.running.discard(point)
-            self.finished.add(point)
-            self.failed += row["status"] != "ok"
-            self._show(f"  {point} {row['method']} {row['status']} {row.get('wall_s', math.nan):.1f} s")
-
-    def tick(self) -> None:
-        with self.lock:
-            self._show("")
-
-    def _show(self, note: str) -> None:
-        if self.tty:
-            print("\r" + self.line()[:150].ljust(100), end="", file=self.stream, flush=True)
-        else:
-            print(self.line() + note, file=self.stream, flush=True)
-
-    def close(self) -> None:
-        if self.tty:
-            print(file=self.stream, flush=True)
-
-
-def duration(s: float) -> str:
-    s = int(round(s))
-    if s >= 3600:
-        return f"{s // 3600}h{s // 60 % 60:02d}m"
-    return f"{s // 60}m{s % 60:02d}s" if s >= 60 else f"{s}s"
-
-
-# ---- a point's numbers ------------------------------------------------------------------
 
 def _summaries(path: Path) -> list[dict]:
     """The trial summaries of a log, through the MCAP index: only the chunks that hold one,
@@ -84,7 +25,6 @@ def _summaries(path: Path) -> list[dict]:
     try:
         return _indexed(path, "/trial/summary")
     except Exception:   # cut, or written otherwise: the reader that follows any file
-        from harness.log.analyze import open_log
         return [m for _, m in open_log(path, columns=("final",), truth=False).topic("/trial/summary")]
 
 
@@ -217,7 +157,7 @@ def print_summary(rows: list[dict], total: int) -> None:
         t = [r["trials_to_90"] for r in ok if r["trials_to_90"] is not None]
         cost = f"{_q(c, 0.5):.4g} [{_q(c, 0.1):.4g}, {_q(c, 0.9):.4g}]" if c else "-"
         tt = f"{_q(t, 0.5):.3g} ({len(t)}/{len(ok)})" if t else f"- (0/{len(ok)})"
-        print(f"{LABELS.get(m, m):<8} {len(rs):>6} {len(rs) - len(ok):>6}  {cost:>36}  {tt:>32}")
+        print(f"{method_label(m):<8} {len(rs):>6} {len(rs) - len(ok):>6}  {cost:>36}  {tt:>32}")
     for r in bad[:5]:
         print(f"  {r['point']} {r['method']} {r['status']}: {r.get('error') or r.get('reason')}")
     if len(bad) > 5:
@@ -252,7 +192,7 @@ def plot(rows: list[dict], camp, out_dir: str | Path) -> list[Path]:
             ax[0].boxplot([c], positions=[x], widths=width * 0.8, showfliers=False,
                           medianprops={"color": colors[m]})
             ax[0].plot(x + rng.uniform(-0.25, 0.25, len(c)) * width, c, "o", ms=3, mfc="none",
-                       color=colors[m], label=LABELS.get(m, m) if g == 0 else None)
+                       color=colors[m], label=method_label(m) if g == 0 else None)
     ax[0].set_xticks(range(len(groups)), [", ".join(f"{a.split('.')[-1]}={v:g}" if isinstance(v, float)
                                                     else f"{a.split('.')[-1]}={v}" for a, v in zip(variants, k))
                                           for k in groups] if variants else ["all points"])
@@ -268,10 +208,10 @@ def plot(rows: list[dict], camp, out_dir: str | Path) -> list[Path]:
                 ax[1].semilogy(range(1, len(c) + 1), c, color=colors[m], lw=0.6, alpha=0.35)
             n = max(len(c) for c in curves)
             med = [_q([c[k] for c in curves if len(c) > k], 0.5) for k in range(n)]
-            ax[1].semilogy(range(1, n + 1), med, color=colors[m], lw=2, label=f"{LABELS.get(m, m)} (median)")
+            ax[1].semilogy(range(1, n + 1), med, color=colors[m], lw=2, label=f"{method_label(m)} (median)")
         else:
             c = [_cost(r) for r in rs]
-            ax[1].axhline(_q(c, 0.5), color=colors[m], ls="--", label=f"{LABELS.get(m, m)} (median, one trial)")
+            ax[1].axhline(_q(c, 0.5), color=colors[m], ls="--", label=f"{method_label(m)} (median, one trial)")
             ax[1].axhspan(_q(c, 0.1), _q(c, 0.9), color=colors[m], alpha=0.12)
     ax[1].set_xlabel("trial")
     ax[1].set_ylabel("true cost")
@@ -286,7 +226,7 @@ def plot(rows: list[dict], camp, out_dir: str | Path) -> list[Path]:
         xs = np.arange(1, n + 1)
         share = [sum(v <= x for v in t) / len(rs) for x in xs]
         ax[2].step(xs, share, where="post", color=colors[m],
-                   label=f"{LABELS.get(m, m)} ({len(t)}/{len(rs)} reach it)")
+                   label=f"{method_label(m)} ({len(t)}/{len(rs)} reach it)")
     ax[2].set_ylim(-0.02, 1.02)
     ax[2].set_xlabel("trials run")
     ax[2].set_ylabel("share of points")
@@ -298,57 +238,3 @@ def plot(rows: list[dict], camp, out_dir: str | Path) -> list[Path]:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return [path]
-
-
-# ---- the command ---------------------------------------------------------------------------
-
-def cmd(args) -> int:
-    from harness.campaign import load_campaign, read_row, run_campaign, workers_of
-
-    from harness.config import parse_sets
-
-    camp = load_campaign(args.file, args.out, parse_sets(args.set))
-    dashboard = None if args.dashboard == "off" else _port(args.dashboard)
-    if args.report:
-        from harness.commands import output_file
-        output_file(str(Path(args.report) / "x"))   # its folder, before the sessions
-    if args.no_run:
-        rows = [p.row(r) for p in camp.points if (r := read_row(p)) is not None]
-        if not rows:
-            raise UserError(f"campaign {camp.name}: no results in {camp.folder} yet; run it without --no-run")
-    else:
-        rows = run_campaign(camp, workers=workers_of(args), scheduler=args.scheduler, fresh=args.fresh,
-                            retry_failed=args.retry_failed, dashboard=dashboard)
-    print_summary(rows, len(camp.points))
-    print(f"results: {camp.folder / 'results.csv'} (and results.parquet)")
-    if args.report:
-        for path in plot(rows, camp, args.report):
-            print(f"wrote {path}")
-    return 0
-
-
-def _port(text: str) -> int:
-    if not text.isdigit() or int(text) > 65535:
-        raise UserError(f"--dashboard {text!r}: expected a port number (0: any free one) or off")
-    return int(text)
-
-
-def register(sub) -> None:
-    c = sub.add_parser("campaign", help="many sessions in parallel over a grid of configurations (Dask)",
-                       description="Run every point of a campaign file as a logged session on Dask "
-                                   "distributed; one row per point in results.csv and results.parquet.")
-    c.add_argument("file", help="campaign .toml ([campaign], [set], [grid], [sample])")
-    from harness.campaign import DASHBOARD_PORT, add_engine_options
-
-    add_engine_options(c)
-    c.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
-                   help="override a field of every point, over the file's [set] (repeatable)")
-    c.add_argument("--out", metavar="DIR", help="folder of the campaigns (default: <output.dir>/campaigns)")
-    c.add_argument("--report", metavar="DIR", help="draw the cost distributions and trials-to-threshold plots")
-    c.add_argument("--no-run", action="store_true", help="only report the results there are")
-    c.add_argument("--fresh", action="store_true", help="run every point again, ignoring earlier results")
-    c.add_argument("--retry-failed", action="store_true", help="run the failed points again")
-    c.add_argument("--dashboard", default=str(DASHBOARD_PORT), metavar="PORT",
-                   help=f"the local cluster's dashboard port on 127.0.0.1 (default {DASHBOARD_PORT}; off)")
-    from harness.commands import file_errors
-    c.set_defaults(func=file_errors(cmd))

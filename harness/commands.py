@@ -1,88 +1,37 @@
 """The harness's subcommands: run, config, analyze, compare, export, bench.
 
-Output files (--json FILE, --out FILE, --plot DIR or FILE): a missing folder is created
-(asking the user to make it first helps no one); `--json -` writes the JSON to stdout and
-the human-readable report to stderr, so the JSON can be piped.
+Output files follow harness.outputs (a missing folder is created, `--json -` pipes).
 """
 from __future__ import annotations
 
-import contextlib
-import functools
-import json
 import sys
-from pathlib import Path
 
+from can_bridge.rig import open_rig
 from can_bridge.wire.settings import Sensing, TimingSetting
-from controller.method import Hessian, MethodName
-from harness.config import load_config, parse_sets
+from controller.method import Hessian
+from harness.bench import wire as wire_bench
+from harness.bench import arm as arm_bench, safety as safety_bench
+from harness.bench.lqr import cmd_bench_lqr, cmd_bench_timing
+from harness.bench.session import register as register_session_bench
+from harness.campaign import add_engine_options, register as register_campaign
+from harness.config import load, load_config, parse_sets
+from harness.homing import home, start_check
+from harness.log.analyze import (SUMMARY_COLUMNS, compare, export, open_log, plot_session, print_summary,
+                                  summarize)
+from harness.outputs import file_errors, report_stream, write_json
+from harness.replay import register as register_replay
+from harness.session import Session
+from harness.testing import register as register_testing
 from plants.errors import UserError
 from plants.fields import choices
-
-
-def output_file(path: str) -> Path:
-    """`path` with its folder created; a one-line UserError if that cannot be done."""
-    p = Path(path)
-    try:
-        p.parent.mkdir(parents=True, exist_ok=True)
-    except FileExistsError:
-        raise UserError(f"{path}: {p.parent} is a file, expected a folder") from None
-    except OSError as exc:
-        raise UserError(f"{path}: cannot create its folder {p.parent} ({exc.strerror or exc})") from None
-    return p
-
-
-def prepare_outputs(*dests: str | None) -> None:
-    """Create the folders of the output files a command will write (None and - skipped)."""
-    for d in dests:
-        if d and d != "-":
-            output_file(d)
-
-
-def write_json(dest: str, obj, stdout=None, **dump) -> None:
-    """JSON to the file `dest` (its folder created), or to `stdout` (default sys.stdout)
-    for "-"."""
-    if dest == "-":
-        out = stdout or sys.stdout
-        json.dump(obj, out, indent=1, **dump)
-        out.write("\n")
-        out.flush()
-        return
-    with open(output_file(dest), "w") as fh:
-        json.dump(obj, fh, indent=1, **dump)
-    print(f"wrote {dest}")
-
-
-@contextlib.contextmanager
-def report_stream(json_dest: str | None):
-    """With `--json -` stdout carries only the JSON: the report goes to stderr. Yields the
-    real stdout, for write_json."""
-    stdout = sys.stdout
-    if json_dest == "-":
-        with contextlib.redirect_stdout(sys.stderr):
-            yield stdout
-    else:
-        yield stdout
-
-
-def file_errors(func):
-    """A file that cannot be read or written is a one-line error, not a traceback."""
-    @functools.wraps(func)
-    def wrapper(args):
-        try:
-            return func(args)
-        except OSError as exc:
-            if isinstance(exc, BrokenPipeError):
-                raise
-            name = exc.filename or "output"
-            raise UserError(f"{name}: {exc.strerror or exc}") from None
-    return wrapper
 
 
 def _add_run_options(p) -> None:
     p.add_argument("--config", metavar="FILE", help="TOML configuration (default: the built-in Section VI task)")
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="override one field, e.g. --set task.T=1.0 (repeatable)")
-    p.add_argument("--method", choices=choices(MethodName), help="controller (default hiloc)")
+    p.add_argument("--method", metavar="NAME", help="controller: hiloc (default), ff, fb, rti or a method an "
+                   "installed package registers (harness.methods)")
     p.add_argument("--bus", help="virtual (default), socketcan:vcan0, or any python-can INTERFACE:CHANNEL")
     p.add_argument("--timing", choices=choices(TimingSetting),
                    help="SYNC timing (default auto: lockstep with the stand-in the harness starts, "
@@ -94,9 +43,6 @@ def _add_run_options(p) -> None:
 
 
 def register(sub) -> None:
-    from harness.campaign import add_engine_options
-    from harness.campaign_report import register as register_campaign
-
     run = sub.add_parser("run", help="run a session: the arm teaches itself the task, trial by trial",
                          description="Iterative HIL-OC (or a baseline) over CAN against the arm; every frame "
                                      "and decision goes to an MCAP file under logs/.")
@@ -182,9 +128,9 @@ def register(sub) -> None:
     arm.set_defaults(func=_bench_arm)
 
     wire = bsub.add_parser("wire", help="CAN wire benchmarks: codec, lockstep wire overhead, real-time jitter",
-                           description="Forwards to python -m can_bridge.bench: WHAT in codec, wire, realtime, "
+                           description="Forwards to python -m harness.bench.wire: WHAT in codec, wire, realtime, "
                                        "estimator, all; --bus, --steps, --seconds, --sched, --json.")
-    wire.add_argument("rest", nargs="*", metavar="ARG", help="arguments of can_bridge.bench (see -- --help)")
+    wire.add_argument("rest", nargs="*", metavar="ARG", help="arguments of harness.bench.wire (see -- --help)")
     wire.set_defaults(func=_bench_wire)
 
     saf = bsub.add_parser("safety", help="time to the safe state for each fault (docs/safety.md)",
@@ -201,17 +147,13 @@ def register(sub) -> None:
     tim.add_argument("--json", default=None, metavar="FILE", help="write the figures as JSON (- for stdout)")
     tim.set_defaults(func=_bench_timing)
 
-    from harness.bench.session import register as register_session_bench
     register_session_bench(bsub)   # hil bench session
     register_campaign(sub)
-    from harness.testing import register as register_testing
     register_testing(sub)        # hil test: fault scenarios and verdicts
-    from harness.replay import register as register_replay
     register_replay(sub)         # hil replay: a logged trial through the controller again
 
 
 def _run(args):
-    from harness.session import Session
     if args.resume:
         if args.config or args.set or args.method or args.bus or args.param or args.fault:
             raise UserError("--resume: the session continues with the configuration in its log; "
@@ -229,9 +171,6 @@ def _run(args):
 
 
 def _home(args):
-    from can_bridge.rig import open_rig
-    from harness.homing import home, start_check
-
     cfg = load_config(args)
     if cfg.wire.warning():
         print(f"hil: warning: {cfg.wire.warning()}", file=sys.stderr)
@@ -249,7 +188,6 @@ def _home(args):
 
 
 def _config_show(args):
-    from harness.config import load
     cfg = load(args.file)
     sets = parse_sets(args.set)
     if sets:
@@ -260,7 +198,6 @@ def _config_show(args):
 
 @file_errors
 def _analyze(args):
-    from harness.log.analyze import SUMMARY_COLUMNS, open_log, plot_session, print_summary, summarize
     # the summary needs a few columns of the steps; the plots their states and controls
     log = open_log(args.log) if args.plot else open_log(args.log, SUMMARY_COLUMNS, truth=False)
     s = summarize(log)
@@ -276,41 +213,34 @@ def _analyze(args):
 
 @file_errors
 def _compare(args):
-    from harness.log.analyze import compare
     compare(args.logs, args.plot)
     return 0
 
 
 @file_errors
 def _export(args):
-    from harness.log.analyze import export
     print(f"wrote {export(args.log, args.format, args.out)}")
     return 0
 
 
 @file_errors
 def _bench_lqr(args):
-    from harness.bench.lqr import cmd_bench_lqr
     return cmd_bench_lqr(args)
 
 
 @file_errors
 def _bench_arm(args):
-    from harness.bench.arm import cmd
-    return cmd(args)
+    return arm_bench.cmd(args)
 
 
 def _bench_wire(args):
-    from can_bridge.bench import main
-    return main(args.rest)
+    return wire_bench.main(args.rest)
 
 
 def _bench_safety(args):
-    from harness.bench.safety import main
-    return main(args.rest)
+    return safety_bench.main(args.rest)
 
 
 @file_errors
 def _bench_timing(args):
-    from harness.bench.lqr import cmd_bench_timing
     return cmd_bench_timing(args)

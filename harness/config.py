@@ -21,13 +21,16 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 import tomllib
 
+from can_bridge.faults import parse_fault, parse_faults
+from can_bridge.rig import RigSpec
 from can_bridge.wire.settings import PlantSettings, WireSettings
 from controller.hiloc import AlphaPolicy, HILOCSettings
 from controller.homing import HomingSettings
-from controller.method import MethodName
 from controller.problem import ArmTask, ModelSettings
+from harness import methods
 from plants.errors import UserError
-from plants.fields import Settings, SettingError, choice, number, redefault, text
+from plants.fields import Settings, SettingError, number, redefault, table, text
+from plants.params import parse_overrides
 
 
 class ConfigError(UserError):
@@ -41,7 +44,8 @@ class MethodSettings(HILOCSettings):
     the du^{i-1} coupling of (20) off, alpha held at 1/32 and a budget of 30 trials; the
     first two leave the fixed point unchanged."""
 
-    name: MethodName = choice(MethodName.HILOC)
+    name: str = text("hiloc")     # a name in harness.methods (built-in or an installed package's)
+    options: dict = table()         # for a method from another package: reaches its build untouched
     # measured best on both benches (README "Reproducing the paper"): the trust-region step
     # with the Riccati sweep and model learning; `--set method.alpha_policy=paper` is the paper
     alpha_policy: AlphaPolicy = redefault(HILOCSettings, "alpha_policy", AlphaPolicy.TRUST)
@@ -53,6 +57,11 @@ class MethodSettings(HILOCSettings):
     rti_every: int = number(20, positive=True, integer=True)
     rti_horizon: int = number(0, nonneg=True, integer=True)   # steps; 0 = the rest of the task
     alg1_max_iter: int = number(300, positive=True, integer=True)
+
+    def check(self) -> None:
+        super().check()
+        if self.name not in methods.names():
+            raise SettingError("name", f"expected one of {', '.join(methods.names())}, got {self.name!r}")
 
 
 @dataclass(frozen=True)
@@ -100,11 +109,10 @@ class Config:
             if k not in d:
                 raise ConfigError(f"config: unknown section [{k}]; expected one of " + ", ".join(d))
         return from_dict({**d, **{k: {**d[k], **v} for k, v in sections.items()},
-                          "faults": [f.as_dict() for f in self.faults]})
+                          "faults": list(self.faults)})   # parsed once: kept as FaultSpecs
 
     def with_faults(self, *specs) -> "Config":
         """A copy with more faults (tables or compact --fault texts), checked."""
-        from can_bridge.faults import parse_fault
         extra = [parse_fault(s, len(self.faults) + i) for i, s in enumerate(specs)]
         return replace(self, faults=self.faults + tuple(extra))
 
@@ -119,7 +127,6 @@ class Config:
 
     def rig_spec(self, truth: bool = True, first_trial: int = 0):
         """The rig of this configuration (can_bridge.rig), ground truth collected by default."""
-        from can_bridge.rig import RigSpec
         return RigSpec(wire=self.wire, plant=self.plant, period=self.task.dt,
                        x0=tuple(self.make_problem().x0), truth=truth, faults=self.faults,
                        first_trial=first_trial)
@@ -158,7 +165,6 @@ def from_dict(d: dict) -> Config:
             out[sec] = cls(**d.get(sec, {}))
         except SettingError as exc:
             raise ConfigError(f"config {sec}.{exc.name}: {exc.detail}") from None
-    from can_bridge.faults import parse_faults
     try:
         faults = parse_faults(d.get("faults"), "config faults")
     except UserError as exc:
@@ -166,19 +172,25 @@ def from_dict(d: dict) -> Config:
     return Config(**out, faults=faults)
 
 
+def read_toml(path: str | Path, what: str, where: str, error: type = UserError) -> dict:
+    """A TOML file's tables; a one-line `error` if it is missing, not text or not TOML
+    ("{what} not found: PATH", "{where} PATH: not valid TOML (...)")."""
+    p = Path(path)
+    if not p.is_file():
+        raise error(f"{what} not found: {p}")
+    try:
+        return tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{where} {p}: not valid TOML ({exc})") from None
+    except UnicodeDecodeError:
+        raise error(f"{where} {p}: not a text file") from None
+
+
 def load(path: str | Path | None) -> Config:
     """The configuration in `path` (None: the defaults)."""
     if path is None:
         return Config()
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"config file not found: {p}")
-    try:
-        data = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"config file {p}: not valid TOML ({exc})") from None
-    except UnicodeDecodeError:
-        raise ConfigError(f"config file {p}: not a text file") from None
+    data = read_toml(path, "config file", "config file", ConfigError)
     return from_dict(data)
 
 
@@ -208,8 +220,6 @@ QUICK_FLAGS = {"method": ("method", "name"), "bus": ("wire", "bus"), "timing": (
 
 def load_config(args) -> Config:
     """The configuration of a command: --config FILE, then --set, then the shortcut flags."""
-    from plants.params import parse_overrides
-
     cfg = load(getattr(args, "config", None))
     sets = parse_sets(getattr(args, "set", None))
     quick: dict = {}

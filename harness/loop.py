@@ -11,9 +11,13 @@ import sys
 import time
 
 from can_bridge.cli import add_plant_options, floats, plant_settings
+from can_bridge.host import set_scheduling
+from can_bridge.rig import RigSpec, open_rig
 from can_bridge.wire.settings import EstimatorName, Sensing, Timing, TimingSetting, WireSettings
+from controller.pd import SETTLE_TOL, PDStep, settled
 from plants.errors import UserError
 from plants.fields import choices
+from plants.params import Q0, X0
 
 
 def register(subparsers) -> None:
@@ -40,11 +44,6 @@ def register(subparsers) -> None:
 
 
 def cmd_loop(args) -> int:
-    from can_bridge.host import set_scheduling
-    from can_bridge.rig import RigSpec, open_rig
-    from controller.pd import SETTLE_TOL, PDStep, settled
-    from plants.params import Q0, X0
-
     if not (args.period > 0):
         raise UserError(f"--period {args.period!r}: expected > 0 seconds")
     if args.sched in ("batch", "fifo"):   # asked for: this process too (auto: the plant's only)

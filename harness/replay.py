@@ -28,8 +28,14 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from can_bridge.rig import RigSpec, open_rig
 from can_bridge.wire import codec
+from can_bridge.wire.bus import open_bus
+from can_bridge.wire.settings import WireSettings
+from harness.log.analyze import open_log
 from harness.log.channels import frame_dicts
+from harness.methods import build_method
+from harness.session import read_session
 from plants.errors import UserError
 
 HOT_RX = frozenset(codec.ENCODER_IDS + codec.DRIVE_TPDO_IDS + codec.TRUTH_IDS)
@@ -134,8 +140,6 @@ def _trial_frames(log, k: int):
 
 def rebuild(config, log, k: int):
     """The method as it was when trial k started (earlier trials' X, U through a fresh one)."""
-    from harness.session import build_method
-
     problem = config.make_problem()
     model = config.make_model()
     method = build_method(config, problem, model, Path(config.output.dir) / ".cache")
@@ -155,8 +159,6 @@ def replay(log_path: str | Path, trial: Optional[int] = None,
            wrap: Optional[Callable] = None) -> ReplayResult:
     """Replay trial `trial` (default: the last one with frames); `wrap(policy)` may change the
     policy (a deliberately altered controller, to check that the replay tells)."""
-    from can_bridge.rig import RigSpec, open_rig
-    from harness.session import read_session
 
     config, log = read_session(log_path)
     trials = {t["trial"]: t for t in log.trials()}
@@ -189,7 +191,6 @@ def replay(log_path: str | Path, trial: Optional[int] = None,
     result.logged_abort = s.get("abort_reason", "") if s.get("aborted") else ""
     wire = config.wire.as_dict()
     wire.update(bus=f"virtual:hil-replay-{os.getpid()}-{time.monotonic_ns()}", start_plant=True)
-    from can_bridge.wire.settings import WireSettings
     spec = RigSpec(wire=WireSettings(**wire), plant=config.plant, period=config.task.dt,
                    x0=tuple(problem.x0), null_plant=True)
     sent: list[tuple] = []
@@ -231,8 +232,6 @@ def play_onto(log_path: str | Path, bus: str, trial: Optional[int] = None, perio
     """Send the log's controller frames onto `bus`, paced by their logged times (or SYNC j
     at j x period); returns counts and the SYNC spacing achieved."""
     import can
-    from harness.log.analyze import open_log
-    from can_bridge.wire.bus import open_bus
 
     log = open_log(log_path)
     frames = [(t, m) for t, m in frame_dicts(log.frames(trial=trial))

@@ -19,9 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-import hashlib
 import json
-import os
 import signal
 import sys
 import time
@@ -29,11 +27,16 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.method import LearningMethod, Method, MethodName, TimedPolicy
-from harness.config import Config, from_dict
+from can_bridge.host import freeze_heap
+from can_bridge.rig import open_rig
 from controller.homing import HomingError
+from controller.method import LearningMethod, Method, TimedPolicy
+from harness.config import Config, from_dict
 from harness.homing import prepare_start, start_check
+from harness.log.analyze import open_log
+from harness.log.channels import TOPICS, message_trial
 from harness.log.writer import McapLog, stamp
+from harness.methods import build_method, entry as method_entry
 from harness.trial import FrameBuffer, run_trial
 from plants.errors import UserError
 
@@ -48,54 +51,10 @@ class SessionAborted(RuntimeError):
     """A trial was aborted by the wire (fault, missing readings): the session stops."""
 
 
-# ---- methods -------------------------------------------------------------------------
-
-def _alg1_cached(config: Config, problem, model, cache_dir: Path):
-    """Algorithm 1 on the model (minutes on the arm): computed once per model and task."""
-    from controller.baselines import Alg1Result, algorithm1
-    from controller.sweep import Linearization
-
-    key = hashlib.sha256(json.dumps({"task": config.as_dict()["task"], "model": config.as_dict()["model"],
-                                     "hessian": config.method.hessian,
-                                     "iters": config.method.alg1_max_iter,
-                                     "alg1": "exact-1"},   # the solver's version: old caches differ
-                         sort_keys=True).encode()).hexdigest()[:16]
-    path = cache_dir / f"alg1-{key}.npz"
-    if path.is_file():
-        z = np.load(path)
-        U, X = z["U"], z["X"]
-        sweep = Linearization(problem, model, X, U, config.method.hessian).decoupled(np.zeros_like(U))
-        return Alg1Result(U, X, float(z["cost"]), int(z["iterations"]), str(z["status"]), sweep)
-    sol = algorithm1(problem, model, hessian=config.method.hessian, max_iter=config.method.alg1_max_iter)
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")   # never a half-written cache
-    np.savez(tmp, U=sol.U, X=sol.X, cost=sol.cost, iterations=sol.iterations, status=sol.status)
-    os.replace(tmp, path)
-    return sol
-
-
-def build_method(config: Config, problem, model, cache_dir: Path) -> Method:
-    from controller.baselines import FB, FF, RTIMPC
-    from controller.hiloc import HILOC
-
-    name = config.method.name
-    if name == MethodName.HILOC:
-        return HILOC(problem, model, settings=config.hiloc_settings())
-    sol = _alg1_cached(config, problem, model, cache_dir)
-    if name == MethodName.FF:
-        return FF(problem, sol)
-    if name == MethodName.FB:
-        return FB(problem, sol)
-    return RTIMPC(problem, model, sol.U, every=config.method.rti_every,
-                  horizon=config.method.rti_horizon)
-
-
 # ---- reading a session's trials back -----------------------------------------------
 
 def read_session(path: str | Path):
     """(config, log) of a session log."""
-    from harness.log.analyze import open_log
-
     log = open_log(path)
     cfg_toml = log.metadata.get("config", {}).get("toml")
     if not cfg_toml:
@@ -166,7 +125,7 @@ class Session:
         if path.exists() and not self.overwrite:
             raise UserError(f"log {path} exists; use --overwrite to replace it")
         cache = Path(cfg.output.dir) / ".cache"
-        if cfg.method.name != MethodName.HILOC:
+        if method_entry(cfg.method.name).uses_alg1:
             self.out(f"{cfg.method.name.upper()}: Algorithm 1 on the model (cached in {cache}) ...")
         t = time.perf_counter()
         method = build_method(cfg, problem, model, cache)
@@ -195,13 +154,11 @@ class Session:
         self._report: str | None = None   # the last trial's line, printed once it is on disk
         frames = FrameBuffer()
         try:
-            from can_bridge.rig import open_rig
             # the rig before the log: a refused bus or plant leaves no file behind
             spec = cfg.rig_spec()
             if self.replay:   # resume: fault windows count trials from the log's first
                 spec = dataclasses.replace(spec, first_trial=len(self.replay))
             rig = open_rig(spec, on_frame=frames)
-            from can_bridge.host import freeze_heap
             freeze_heap()     # the set-up's objects: never scanned again (see can_bridge.host)
             log = McapLog(path, cfg.to_toml(), {"method": cfg.method.name, "bus": cfg.wire.bus,
                                                  "resumed_from": self.resumed_from or "",
@@ -387,7 +344,6 @@ class Session:
 
 
 def _trial_of(topic: str, raw: bytes):
-    from harness.log.channels import TOPICS, message_trial
     if topic in TOPICS:
         return message_trial(TOPICS[topic], raw)
     return json.loads(raw).get("trial")

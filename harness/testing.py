@@ -17,16 +17,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 import itertools
-import json
 import os
 from pathlib import Path
 import socket
-import sys
 import time
-import tomllib
 from typing import Optional
 from xml.etree import ElementTree as ET
 
+from harness.config import SECTIONS, ConfigError, from_dict, read_toml
+from harness.log.analyze import open_log
+from harness.outputs import output_file, prepare_outputs, report_stream, write_json
+from harness.session import Session
 from harness.verdicts import ERROR, FAIL, PASS, Expectation, Verdict, judge, parse_expectation
 from plants.errors import UserError
 
@@ -61,8 +62,6 @@ class ScenarioResult:
 
 def scenario_from_dict(d: dict, name: str, path: Optional[Path] = None) -> Scenario:
     """A scenario from its parsed TOML; a one-line UserError naming the file and the table."""
-    from harness.config import SECTIONS, ConfigError, from_dict
-
     where = f"scenario {path or name}"
     d = dict(d)
     head = d.pop("scenario", {})
@@ -93,14 +92,7 @@ def scenario_from_dict(d: dict, name: str, path: Optional[Path] = None) -> Scena
 
 def load_scenario(path: str | Path) -> Scenario:
     p = Path(path)
-    if not p.is_file():
-        raise UserError(f"scenario file not found: {p}")
-    try:
-        d = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"scenario {p}: not valid TOML ({exc})") from None
-    except UnicodeDecodeError:
-        raise UserError(f"scenario {p}: not a text file") from None
+    d = read_toml(p, "scenario file", "scenario")
     return scenario_from_dict(d, p.stem, p)
 
 
@@ -131,9 +123,6 @@ def collect(paths: list[str]) -> list[Scenario]:
 
 def run_scenario(sc: Scenario, out_dir: str | Path = "logs/tests", echo=None) -> ScenarioResult:
     """The scenario's session (a bus of its own on the virtual bus), then its verdicts."""
-    from harness.log.analyze import open_log
-    from harness.session import Session
-
     cfg = sc.config
     bus = cfg.wire.bus
     if bus.split(":")[0].split(",")[0].strip().lower() == "virtual":
@@ -167,7 +156,6 @@ def run_scenario(sc: Scenario, out_dir: str | Path = "logs/tests", echo=None) ->
 
 
 def judge_log(log_path: str | Path, sc: Scenario) -> ScenarioResult:
-    from harness.log.analyze import open_log
     t0 = time.perf_counter()
     log = open_log(log_path)
     verdicts = judge(log, sc.expect)
@@ -256,8 +244,6 @@ def register(sub) -> None:
 
 
 def cmd_test(args) -> int:
-    from harness.commands import output_file, prepare_outputs, report_stream, write_json
-
     prepare_outputs(args.junit, args.json)
     scenarios = collect(args.scenarios)
     if args.select:

@@ -24,13 +24,15 @@ or ERROR (the log cannot answer, e.g. no injection of the fault it refers to). K
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-import math
-from typing import Any, Callable, Optional
+from typing import Callable, Optional
 
-from can_bridge.wire import codec
 from can_bridge.device.cia402 import CW_DISABLE_VOLTAGE, CW_QUICK_STOP, SW_FAULT
-from can_bridge.faults import bool_rule, frame_ids, number_rule, one_of_rule, parse_window
+from can_bridge.faults import frame_ids
+from can_bridge.wire import codec
+from harness.config import from_dict
 from plants.errors import UserError
+from plants.kinded import (bool_rule, check_params, number_rule, one_of_rule, parse_window,
+                           take_kind, text_rule)
 
 PASS, FAIL, ERROR = "PASS", "FAIL", "ERROR"
 
@@ -93,7 +95,6 @@ class LogView:
 
     def __init__(self, log) -> None:
         import tomllib
-        from harness.config import from_dict
 
         self.log = log
         toml = log.metadata.get("config", {}).get("toml")
@@ -456,7 +457,7 @@ EXPECTATIONS: dict[str, Kind] = {
                           "and / or TPDO1 (actual)"),
     "trial_not_used": Kind(_trial_not_used, {"trials": (None, _trials_rule), **_FAULT},
                            "the fault's trials (or `trials`) were aborted or rejected, never accepted"),
-    "aborted": Kind(_aborted, {"emcy": (None, number_rule(0, 0xFFFF, integer=True)), "reason": (None, str),
+    "aborted": Kind(_aborted, {"emcy": (None, number_rule(0, 0xFFFF, integer=True)), "reason": (None, text_rule),
                                **_TRIAL},
                     "the session aborted; optionally in `trial`, with EMCY `emcy` on the bus, `reason` "
                     "in its text"),
@@ -474,7 +475,7 @@ EXPECTATIONS: dict[str, Kind] = {
     "all_frames_logged": Kind(_all_frames_logged, {},
                               "per trial, the SYNC/RPDO1 frames in the log equal what the controller sent "
                               "and the hot-path frames received are at least what it counted"),
-    "injected": Kind(_injected, {**_FAULT, "action": (None, str), **_TRIAL, **_COUNT},
+    "injected": Kind(_injected, {**_FAULT, "action": (None, text_rule), **_TRIAL, **_COUNT},
                      "the fault was injected `count` times (or min..max; default at least once)"),
     "frames": Kind(_frames, {"id": (None, _frame_id), "dir": (None, one_of_rule("tx", "rx")),
                              "error": (None, bool_rule), **_TRIAL, **_COUNT},
@@ -486,28 +487,9 @@ EXPECTATIONS: dict[str, Kind] = {
 
 def parse_expectation(obj, index: int, where: str) -> Expectation:
     where = f"{where}[{index}]"
-    if not isinstance(obj, dict):
-        raise UserError(f"{where}: expected a table with kind and parameters, got {obj!r}")
-    d = dict(obj)
-    kind = d.pop("kind", None)
-    if kind not in EXPECTATIONS:
-        raise UserError(f"{where}: kind {kind!r}: expected one of {', '.join(EXPECTATIONS)}")
+    kind, d = take_kind(obj, EXPECTATIONS, where, " and parameters")
     k = EXPECTATIONS[kind]
-    params = {}
-    for name, val in d.items():
-        if name not in k.params:
-            raise UserError(f"{where} ({kind}): unknown parameter {name!r}; expected one of "
-                            + (", ".join(k.params) or "none"))
-        rule = k.params[name][1]
-        try:
-            if rule is str:
-                if not isinstance(val, str):
-                    raise ValueError(f"expected a string, got {val!r}")
-                params[name] = val
-            else:
-                params[name] = rule(val)
-        except ValueError as exc:
-            raise UserError(f"{where} ({kind}) {name}: {exc}") from None
+    params = check_params(d, k.params, f"{where} ({kind})")
     for n in k.need:
         if n not in params:
             raise UserError(f"{where} ({kind}): needs {n}")

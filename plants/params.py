@@ -23,6 +23,9 @@ import math
 
 import numpy as np
 
+from plants.errors import UserError
+from plants.fields import SettingError
+
 
 BOUNDS = ("any", "positive", "nonneg")  # every value must also be finite
 
@@ -157,7 +160,6 @@ ArmParams = make_dataclass(
 
 def check_arm_overrides(name: str, values: dict) -> dict[str, float]:
     """A table of NAME = number overrides as floats; `SettingError` naming `name` otherwise."""
-    from plants.fields import SettingError
 
     out = {}
     for k, v in values.items():
@@ -174,7 +176,6 @@ def check_arm_overrides(name: str, values: dict) -> dict[str, float]:
 
 def parse_overrides(items: list[str] | None) -> dict[str, float]:
     """`--param NAME=VALUE` options as {name: value}; a clear one-line error otherwise."""
-    from plants.errors import UserError
 
     out: dict[str, float] = {}
     for item in items or []:

@@ -94,3 +94,4 @@ def known_device_state(ctl) -> None:
 def device_state():
     """known_device_state, for fixtures that share a stand-in across tests."""
     return known_device_state
+

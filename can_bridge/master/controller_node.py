@@ -71,6 +71,7 @@ Ground truth is not this class's business: `plant_node.TruthRecorder` (in-proces
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import logging
 import math
@@ -79,6 +80,7 @@ import time
 from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
+from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from can_bridge.master import cia402_master, conformance, kernel_sync
 
@@ -255,19 +257,12 @@ class ControllerNode(CanNode):
                  fmt: Optional[str] = "<H") -> Any:
         """Upload one object; `fmt` unpacks it (None: the raw bytes). DriveError on an abort
         or no answer."""
-        from canopen.sdo import SdoAbortedError, SdoCommunicationError
-
         sdo = self.nodes[node].sdo
         if timeout is not None:
             sdo.RESPONSE_TIMEOUT = timeout
         try:
-            data = sdo.upload(index, sub)
-        except SdoAbortedError as exc:
-            raise DriveError(f"node 0x{node:02X}: SDO read 0x{index:04X}:{sub} aborted "
-                             f"(0x{exc.code:08X})") from None
-        except SdoCommunicationError as exc:
-            raise DriveError(f"node 0x{node:02X} did not answer SDO read 0x{index:04X} "
-                             f"within {sdo.RESPONSE_TIMEOUT:.2g} s ({exc})") from None
+            with _sdo_errors(node, "read", index, sub, sdo.RESPONSE_TIMEOUT):
+                data = sdo.upload(index, sub)
         finally:
             sdo.RESPONSE_TIMEOUT = self.sdo_timeout
         if fmt is None:
@@ -276,16 +271,8 @@ class ControllerNode(CanNode):
 
     def sdo_write(self, node: int, index: int, data: bytes, sub: int = 0) -> None:
         """Download one object; DriveError on an abort or no answer."""
-        from canopen.sdo import SdoAbortedError, SdoCommunicationError
-
-        try:
+        with _sdo_errors(node, "write", index, sub, self.sdo_timeout):
             self.nodes[node].sdo.download(index, sub, data)
-        except SdoAbortedError as exc:
-            raise DriveError(f"node 0x{node:02X}: SDO write 0x{index:04X}:{sub} refused "
-                             f"(abort 0x{exc.code:08X})") from None
-        except SdoCommunicationError as exc:
-            raise DriveError(f"node 0x{node:02X} did not answer SDO write 0x{index:04X} "
-                             f"within {self.sdo_timeout:.2g} s ({exc})") from None
 
     def connect(self, timeout: float = 5.0, bench: Optional[bool] = None) -> None:
         """Find the drives (SDO), the encoders (heartbeat) and the bench node, start them
@@ -646,3 +633,16 @@ class ControllerNode(CanNode):
         if self._ksync is not None:
             self._ksync.close()
         self._close_buses()
+
+
+@contextlib.contextmanager
+def _sdo_errors(node: int, what: str, index: int, sub: int, timeout: float):
+    """canopen's SDO errors as one-line DriveErrors naming the node and the object."""
+    try:
+        yield
+    except SdoAbortedError as exc:
+        raise DriveError(f"node 0x{node:02X}: SDO {what} 0x{index:04X}:{sub} refused "
+                         f"(abort code 0x{exc.code:08X})") from None
+    except SdoCommunicationError as exc:
+        raise DriveError(f"node 0x{node:02X} did not answer SDO {what} 0x{index:04X}:{sub} "
+                         f"within {timeout:.2g} s ({exc})") from None

@@ -22,7 +22,7 @@ Velocity. At 1 kHz one count (2*pi/4096 = 1.53e-3 rad) of raw finite difference 
 The position passed to the controller is the measured angle (`position="measured"`,
 quantisation error within +-1/2 count) or the tracker's (`position="filtered"`).
 Ideal sensing (the FMU's exact state over the bench path) bypasses all of this; see
-`controller_node`. Measured noise figures: docs/can.md and `python -m can_bridge.bench`.
+`controller_node`. Measured noise figures: docs/can.md and `python -m harness.bench.wire`.
 """
 from __future__ import annotations
 

@@ -15,9 +15,13 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from harness.bench.lqr import Progress
-from harness.config import Config
+from controller.metrics import diverged, growth
+from harness.campaign import map_sessions, workers_of
+from harness.config import Config, load_config
+from harness.log.analyze import open_log
+from harness.outputs import Progress, output_file, prepare_outputs, report_stream, write_json
 from harness.session import Session
+from plants.errors import UserError
 
 
 class _KeepMethod(Session):
@@ -57,11 +61,8 @@ def _phase_stats(policy) -> dict | None:
 
 
 def _run(cfg: Config) -> dict:
-    from controller.metrics import diverged, growth
-
     session = _KeepMethod(cfg, out=lambda *_: None)
     res = session.run()
-    from harness.log.analyze import open_log
     log = open_log(res.path)
     rows = [t["summary"] for t in log.trials() if t["summary"]]
     accepted = [r for r in rows if r["accepted"]]
@@ -126,7 +127,6 @@ def run(out: Path, trials: int, sensings: list[str], rti: bool, base: Config | N
             sec["output"] = {"dir": str(out), "name": f"{stamp}-{_slug(label)}-{sensing}"}
             sec["output"]["dir"] = str(out)
             jobs.append((sensing, label, base.with_overrides(**sec)))
-    from harness.campaign import map_sessions
     runs = map_sessions(_run, [c for _, _, c in jobs], workers=workers, scheduler=scheduler,
                         on_result=lambda i, _: progress.step(f"{jobs[i][1]} ({jobs[i][0]})"))
     for sensing in sensings:
@@ -252,19 +252,14 @@ def trials_plot_path(path: str) -> str:
 
 
 def cmd(args) -> int:
-    from harness.config import load_config
-    from plants.errors import UserError
-
     sensings = [s.strip() for s in args.columns.split(",") if s.strip()]
     for s in sensings:
         if s not in ("ideal", "encoders"):
             raise UserError(f"--sensing {args.columns!r}: expected a list of ideal, encoders")
-    from harness.commands import output_file, prepare_outputs, report_stream, write_json
 
     prepare_outputs(args.json, args.plot)   # before minutes of sessions, not after
     base = load_config(args)
     out = Path(args.out)
-    from harness.campaign import workers_of
     result = run(out, args.trials, sensings, not args.no_rti, base, workers_of(args), getattr(args, "scheduler", None))
     with report_stream(args.json) as stdout:
         print_table(result)

@@ -9,38 +9,24 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import math
-import sys
 import time
 
 import numpy as np
 
+from controller.baselines import FB, FF, LinearMPC, LinearMPCPolicy, algorithm1
+from controller.direct import solve_lqr_direct
+from controller.hiloc import HILOC, HILOCSettings, OnlineStep, offline_sweep
+from controller.learning import LinearLearner
 from controller.method import Hessian
+from controller.problem import ArmDiscreteModel, ArmReachProblem, LinearModel, LQRProblem
+from harness.bench.arm import trials_plot_path
+from harness.campaign import engine_map, workers_of
+from harness.inprocess import LTIPlant, run_method
+from harness.outputs import Progress, output_file, prepare_outputs, report_stream, write_json
+from plants.arm import ArmModel
 from plants.errors import UserError
-
-
-# ---- progress ----------------------------------------------------------------
-
-class Progress:
-    """A one-line progress bar on stderr (plain text when stderr is not a terminal)."""
-
-    def __init__(self, total: int, label: str):
-        self.total, self.label, self.done = total, label, 0
-        self.t0 = time.monotonic()
-        self.tty = sys.stderr.isatty()
-
-    def step(self, note: str = "") -> None:
-        self.done += 1
-        frac = self.done / max(self.total, 1)
-        elapsed = time.monotonic() - self.t0
-        eta = elapsed / frac - elapsed if frac > 0 else 0.0
-        bar = "#" * int(30 * frac)
-        line = f"{self.label} [{bar:<30}] {self.done}/{self.total} {elapsed:5.0f}s eta {eta:4.0f}s {note}"
-        if self.tty:
-            print("\r" + line[:120], end="", file=sys.stderr, flush=True)
-            if self.done == self.total:
-                print(file=sys.stderr)
-        elif self.done == self.total or self.done % max(1, self.total // 10) == 0:
-            print(line, file=sys.stderr, flush=True)
+from plants.lti import LTIFamily
+from plants.params import NOMINAL
 
 
 # ---- Fig. 1 --------------------------------------------------------------------
@@ -60,14 +46,12 @@ class LQRSetup:
     def build(self):
         """(family, the problem discretised with the TRUE system): for I_opt and for the
         evaluation of trials only, never for a controller (see `controller`)."""
-        from plants.lti import LTIFamily
 
         fam = LTIFamily.make(n=self.n, eig_range=self.eig_range, seed=self.seed)
         return fam, self.problem(fam.true)
 
     def problem(self, system):
         """The cLQR with its cost discretised with `system` (ZOH, exact)."""
-        from controller.problem import LQRProblem
 
         eye = np.eye(self.n)
         return LQRProblem.make(system, eye, eye, np.linspace(-1.0, 1.0, self.n), -1.0, 1.0,
@@ -76,7 +60,6 @@ class LQRSetup:
     def controller(self, model_system):
         """What a controller may know: its model alone (its problem's cost is discretised
         with the model too), as (problem, discrete model)."""
-        from controller.problem import LinearModel
 
         return self.problem(model_system), LinearModel.from_system(model_system, self.dt)
 
@@ -86,8 +69,6 @@ from controller.metrics import DIVERGENCE_FACTOR, diverged, growth  # noqa: E402
 
 
 def lqr_optimum(setup: LQRSetup) -> dict:
-    from controller.direct import solve_lqr_direct
-
     fam, prob = setup.build()
     _, I_opt, kkt = solve_lqr_direct(prob, *fam.true.discretize(prob.dt))
     return {"I_opt": I_opt, "kkt_residual": kkt}
@@ -97,8 +78,6 @@ def hiloc_variants(setup: LQRSetup, prob, model):
     """(name, settings, learner) of the HIL-OC columns: the paper's rule per QP Hessian, the
     trust-region step, and the trust-region step with the model re-identified per trial
     (its problem rebuilt with the learned system: the cost is discretised with the model)."""
-    from controller.hiloc import HILOCSettings
-    from controller.learning import LinearLearner
 
     out = []
     for hessian in setup.hessians:
@@ -114,9 +93,6 @@ def hiloc_variants(setup: LQRSetup, prob, model):
 def lqr_point(args: tuple[LQRSetup, float, float]) -> dict:
     """Every method at one s; eps in % of I_opt. The methods see only the model's problem;
     each trial is evaluated with the true one (`truth`)."""
-    from controller.baselines import FB, FF, LinearMPC, algorithm1
-    from controller.hiloc import HILOC
-    from harness.inprocess import LTIPlant, run_method
 
     setup, s, I_opt = args
     fam, truth = setup.build()
@@ -172,8 +148,6 @@ def parse_floats(text: str, name: str, count: int | None = None) -> list[float]:
 
 
 def run_lqr_bench(setup: LQRSetup, s_values: list[float], jobs: int, scheduler: str | None = None) -> dict:
-    from harness.campaign import engine_map
-
     opt = lqr_optimum(setup)
     progress = Progress(len(s_values), "bench lqr")
     args = [(setup, s, opt["I_opt"]) for s in s_values]
@@ -322,10 +296,8 @@ def cmd_bench_lqr(args) -> int:
     hessians = LQRSetup.hessians if args.hessian == "both" else (args.hessian,)
     setup = LQRSetup(n=args.n, eig_range=tuple(lo_hi), seed=args.seed, max_trials=args.max_trials,
                      alpha0=args.alpha0, hessians=hessians)
-    from harness.commands import output_file, prepare_outputs, report_stream, write_json
 
     prepare_outputs(args.json, args.plot)   # before minutes of work, not after
-    from harness.campaign import workers_of
     result = run_lqr_bench(setup, s_values, workers_of(args), getattr(args, "scheduler", None))
     rows = None if len(s_values) <= 12 else [0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5]
     with report_stream(args.json) as stdout:
@@ -333,7 +305,6 @@ def cmd_bench_lqr(args) -> int:
         if args.json:
             write_json(args.json, result, stdout, default=float)
         if args.plot:
-            from harness.bench.arm import trials_plot_path
             plot_lqr(result, str(output_file(args.plot)))
             plot_lqr_trials(result, trials_plot_path(str(output_file(args.plot))))
             print(f"wrote {args.plot} and {trials_plot_path(args.plot)}")
@@ -350,12 +321,6 @@ def _stats(ns: list[int]) -> dict:
 
 def timing(repeats: int = 20) -> dict:
     """HIL-OC online step (m = 3 and m = 20), offline sweep (arm and cLQR), one MPC(20) step."""
-    from controller.baselines import LinearMPCPolicy
-    from controller.hiloc import OnlineStep, offline_sweep
-    from controller.problem import ArmDiscreteModel, ArmReachProblem, LinearModel
-    from plants.arm import ArmModel
-    from plants.params import NOMINAL
-
     rng = np.random.default_rng(0)
     clock = time.perf_counter_ns
     res: dict = {}
@@ -410,8 +375,6 @@ PAPER_US = {"online_step_m3": 30.0, "online_step_m20": 200.0,
 
 
 def cmd_bench_timing(args) -> int:
-    from harness.commands import prepare_outputs, report_stream, write_json
-
     prepare_outputs(args.json)
     res = timing(args.repeats)
     with report_stream(args.json) as stdout:

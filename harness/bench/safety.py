@@ -21,7 +21,11 @@ import time
 
 import numpy as np
 
+from can_bridge.rig import PlantProcess, RigSpec, open_rig, start_plant_process
 from can_bridge.wire import codec
+from can_bridge.wire.bus import open_bus, parse_spec
+from can_bridge.wire.settings import WireSettings
+from plants.params import X0
 
 SCENARIOS = ("plant-killed", "controller-killed", "controller-stopped", "rogue-torque",
              "encoder-invalid", "sync-lost")
@@ -31,7 +35,6 @@ class Observer:
     """Every frame on the bus with its kernel receive time (CLOCK_REALTIME)."""
 
     def __init__(self, bus: str):
-        from can_bridge.wire.bus import open_bus
         self.bus = open_bus(bus, rcvbuf=1 << 24)   # a slow reader must lose nothing
         self.frames: list[tuple[float, int, bytes]] = []
         self._stop = threading.Event()
@@ -81,7 +84,6 @@ def _emcy(fid: int, data: bytes) -> bool:
 
 
 def _plant(bus: str, **kw):
-    from can_bridge.rig import PlantProcess, start_plant_process
     return start_plant_process(PlantProcess(bus=bus, **kw))
 
 
@@ -96,9 +98,6 @@ def _controller_child(bus: str, timing: str, stall_at: int | None = None,
 
 def _rig(bus: str, timing: str, **plant_options):
     """A controller in this process against a plant process it starts (rig.proc)."""
-    from can_bridge.rig import RigSpec, open_rig
-    from can_bridge.wire.settings import WireSettings
-    from plants.params import X0
     rpdo = plant_options.pop("rpdo_timeout", 10)
     return open_rig(RigSpec(wire=WireSettings(bus=bus, timing=timing), period=1e-3, x0=X0,
                             controller={"max_missed": 20}, rpdo_timeout=rpdo,
@@ -107,8 +106,6 @@ def _rig(bus: str, timing: str, **plant_options):
 
 def one_try(scenario: str, bus: str, timing: str) -> float | None:
     """Seconds from the fault to the first frame of the safe state (None: not seen)."""
-    from plants.params import X0
-
     obs = Observer(bus)
     procs = []
     try:
@@ -179,7 +176,6 @@ def _rogue(bus: str) -> float:
     """A third node: max torque 0x6072 up over SDO, then its own setpoints, in a thread."""
     import can
     import struct
-    from can_bridge.wire.bus import parse_spec
     spec = parse_spec(bus)
     rogue = can.Bus(interface=spec.interface, channel=spec.channel, **spec.kwargs)
     sdo = bytes([0x2B, 0x72, 0x60, 0]) + struct.pack("<H", 30000) + b"\0\0"
@@ -200,9 +196,6 @@ def _rogue(bus: str) -> float:
 
 def child(args) -> int:
     """The controller as its own process, for the faults that hit it."""
-    from can_bridge.rig import RigSpec, open_rig
-    from can_bridge.wire.settings import WireSettings
-    from plants.params import X0
     rig = open_rig(RigSpec(wire=WireSettings(bus=args.bus, timing=args.timing, start_plant=False,
                                              sync=args.sync),
                            x0=X0, controller={"max_missed": 1000}, bench=True,

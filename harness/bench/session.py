@@ -30,6 +30,12 @@ from pathlib import Path
 
 import numpy as np
 
+from harness.config import load_config
+from harness.log.analyze import open_log
+from harness.replay import rebuild
+from harness.session import Session
+from plants.errors import UserError
+
 
 def _pcts(a) -> dict:
     a = np.asarray(a, float)
@@ -58,7 +64,6 @@ def analyze_child(log: Path) -> dict:
 def policy_alone(config, log, k: int, rounds: int = 3) -> dict:
     """The session's own policy of trial k out of the session: the method rebuilt from the
     log (as `hil replay` does), its policy called on the states trial k measured."""
-    from harness.replay import rebuild
 
     method, _ = rebuild(config, log, k)
     policy = method.next_policy()
@@ -75,10 +80,7 @@ def policy_alone(config, log, k: int, rounds: int = 3) -> dict:
 
 
 def run(config, out_dir: Path, keep: bool = False) -> dict:
-    from harness.log.analyze import open_log
-    from harness.session import Session
 
-    from plants.errors import UserError
 
     t = time.perf_counter()
     aborted = ""
@@ -161,8 +163,6 @@ def register(bsub) -> None:
 
 
 def _cmd(args) -> int:
-    from harness.config import load_config
-
     cfg = load_config(args)      # --config, --set, --trials
     if args.keep:
         Path(args.keep).mkdir(parents=True, exist_ok=True)

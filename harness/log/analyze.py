@@ -22,6 +22,7 @@ import numpy as np
 from mcap.exceptions import EndOfFile
 from mcap.opcode import Opcode
 
+from harness.config import from_dict
 from harness.log.channels import (FLAG_ERROR, FLAG_TX, FRAME_DTYPE, TOPICS as BINARY, decode_fixed,
                                   decode_frames, frame_dicts)
 from plants.errors import UserError
@@ -462,7 +463,6 @@ def print_summary(s: dict) -> None:
 
 def _arm_problem(log: Log):
     import tomllib
-    from harness.config import from_dict
     cfg = from_dict(tomllib.loads(log.metadata["config"]["toml"]))
     return cfg, cfg.make_problem()
 

@@ -24,6 +24,8 @@ import struct
 
 import numpy as np
 
+from can_bridge.wire.codec import SYNC_ID
+
 PACKAGE = "hil_oc"
 MAX_BATCH = 256
 
@@ -224,7 +226,6 @@ def frame_tuples(frames) -> list[tuple]:
 def frame_batches(rec: np.ndarray) -> list[tuple[int, int]]:
     """(start, end) of each batch of frames (records in time order): a batch starts at each
     SYNC the controller sent, and holds at most MAX_BATCH frames."""
-    from can_bridge.wire.codec import SYNC_ID
 
     n = len(rec)
     sync = (rec["id"] == SYNC_ID) & (rec["flags"] & (FLAG_TX | FLAG_EXTENDED) == FLAG_TX)

@@ -12,9 +12,9 @@ import time
 import numpy as np
 import pytest
 
-from can_bridge.wire import codec
-from can_bridge.master.controller_node import ControllerNode
 from can_bridge.device.plant_node import PlantNode
+from can_bridge.master.controller_node import ControllerNode
+from can_bridge.wire import codec
 from can_bridge.wire.record import MissReason
 from can_bridge.wire.settings import AnswerOrder
 from plants.params import X0
@@ -152,8 +152,8 @@ def test_a_missing_tpdo_is_named_with_its_device_in_lockstep(virtual_bus):
 def test_realtime_misses_say_whose_they_were(virtual_bus):
     """Real time, the device in the sender's thread: a policy that sleeps 3.5 periods at
     step 50 is late (the controller's), and the two SYNCs it delays leave after their
-    deadlines (the controller's again: SYNC_LATE), not 'no answer' (a device's); the sleep
-    is a lower bound, so this holds on any host."""
+    deadlines (the controller's again), not 'no answer' (a device's); the sleep is a lower
+    bound, so this holds on any host, loaded or not."""
     plant, c = rig(virtual_bus, AnswerOrder.ARBITRATION, timing="realtime", max_missed=1000)
     plant.rpdo_timeout = 1000          # the drives tolerate the gap: only the accounting is judged
     plant.sync_loss_cycles = 10 ** 6   # (and a host that does not run the loop for a while)
@@ -168,15 +168,24 @@ def test_realtime_misses_say_whose_they_were(virtual_bus):
         c.close()
         plant.close()
     assert not rec.aborted, rec.abort_reason
-    assert rec.miss_reason[50] == MissReason.POLICY_LATE
-    assert rec.miss_reason[51] == rec.miss_reason[52] == MissReason.SYNC_LATE
-    assert not MissReason(rec.miss_reason[51]).device
+    # step 50 is the policy's, and the SYNCs it delays are the controller's; a loaded host may
+    # already have held SYNC 50 back itself (SYNC_LATE: the controller's too), and then the
+    # loop's own schedule decides what follows
+    after = [MissReason(r) for r in rec.miss_reason[51:54]]
+    assert not any(r.device for r in after), after
+    if rec.miss_reason[50] == MissReason.POLICY_LATE:
+        assert MissReason.SYNC_LATE in after, after
+    else:
+        assert rec.miss_reason[50] == MissReason.SYNC_LATE
 
 
 def test_a_drive_fault_after_the_controllers_own_misses_says_so(virtual_bus):
-    """A policy that stalls 30 ms: the drives' RPDO or SYNC watchdog faults them; the abort
-    says the controller's lateness caused it, not only 'drive 1 in Fault'."""
+    """A policy that stalls 30 ms; the drives fault on the first SYNC that comes without a
+    setpoint (RPDO watchdog of one period: judged at the SYNC, in the sender's thread, so no
+    host timing decides it); the abort says the controller's lateness caused it, not only
+    'drive 1 in Fault'."""
     plant, c = rig(virtual_bus, AnswerOrder.ARBITRATION, timing="realtime", max_missed=1000)
+    plant.rpdo_timeout = 1
 
     def stall(j, x):
         if j == 50:

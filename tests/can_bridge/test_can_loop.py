@@ -6,30 +6,22 @@ import time
 import numpy as np
 import pytest
 
-from can_bridge.wire import codec
 from can_bridge.device.cia402 import State
-from can_bridge.master.controller_node import ControllerNode, DriveError
 from can_bridge.device.plant_node import PlantNode
 from can_bridge.device.truth import TruthRecorder
+from can_bridge.master.controller_node import ControllerNode, DriveError
+from can_bridge.wire import codec
 from controller.pd import PDStep, settled
-from plants.params import X0
 from plants.errors import UserError
+from plants.params import X0
 from plants.params import TORQUE_LIMIT
+from support import wait_for
 
 T = 1e-3
 
 
 def zero_policy(j, x):
     return np.zeros(3)
-
-
-def wait_for(pred, timeout=2.0):
-    t = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > t:
-            return False
-        time.sleep(0.005)
-    return True
 
 
 def test_closed_loop_4s_at_1khz_exact_frames_and_settles(wire):

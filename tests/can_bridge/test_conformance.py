@@ -23,13 +23,14 @@ import pytest
 from canopen.objectdictionary import ODVariable
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
-from can_bridge.wire import codec, od
+from can_bridge.device.plant_node import PlantNode
 from can_bridge.master.cia402_master import DriveError
 from can_bridge.master.controller_node import ControllerNode
-from can_bridge.device.plant_node import PlantNode
 from can_bridge.rig import PlantProcess, start_plant_process, stop_plant_process
+from can_bridge.wire import codec, od
 from can_bridge.wire.settings import PlantSettings
 from plants.params import X0
+from support import wait_for
 
 PERIOD = 1e-3
 RPDO_TIMEOUT = 50        # SYNCs without a setpoint before a drive faults (host hiccups: long)
@@ -116,15 +117,6 @@ class Master:
 
     def close(self) -> None:
         self.net.disconnect()
-
-
-def wait_for(cond, timeout: float = 5.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.002)
-    return cond()
 
 
 def abort_code(fn) -> int | None:

@@ -18,27 +18,19 @@ import canopen
 import numpy as np
 import pytest
 
-from can_bridge.wire import codec, od
 from can_bridge.device.cia402 import State
+from can_bridge.device.plant_node import PlantNode
 from can_bridge.master.cia402_master import DriveError
 from can_bridge.master.controller_node import ControllerNode
-from can_bridge.device.plant_node import PlantNode
+from can_bridge.wire import codec, od
 from plants.params import X0
+from support import wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def zero_policy(j, x):
     return np.zeros(3)
-
-
-def wait_for(cond, timeout=3.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.002)
-    return cond()
 
 
 def plain_bus(virtual_bus: str) -> can.BusABC:
@@ -141,7 +133,7 @@ def test_drive_faults_when_the_master_heartbeat_stops(virtual_bus):
         assert plant.drives[0].sm.state == State.OPERATION_ENABLED
         t0 = time.monotonic()
         hb.stop()            # the master dies
-        assert wait_for(lambda: plant.drives[0].sm.state == State.FAULT, 5.0)
+        assert wait_for(lambda: plant.drives[0].sm.state == State.FAULT)
         reaction = time.monotonic() - t0
         assert wait_for(lambda: codec.EMCY_HEARTBEAT in master.emcy)
         assert plant.drives[0].sm.fault_code == codec.EMCY_HEARTBEAT
@@ -160,7 +152,7 @@ def test_drive_faults_after_a_few_communication_cycles_without_sync(virtual_bus)
             master.net.send_message(codec.DRIVE_RPDO_IDS[0], codec.encode_rpdo(0x0F, 0))
             master.net.send_message(codec.SYNC_ID, codec.encode_sync(j + 1))
             time.sleep(0.002)
-        assert wait_for(lambda: plant.drives[0].sm.state == State.FAULT, 5.0)
+        assert wait_for(lambda: plant.drives[0].sm.state == State.FAULT)
         assert wait_for(lambda: codec.EMCY_SYNC_TIMEOUT in master.emcy)
     finally:
         master.close()
@@ -296,10 +288,10 @@ def test_the_plant_process_dies_with_its_parent(virtual_bus):
     parent = subprocess.Popen([sys.executable, "-c", PARENT, virtual_bus], cwd=ROOT,
                               stdout=subprocess.PIPE, text=True)
     child = int(parent.stdout.readline())
-    assert wait_for(lambda: _alive(child), 5.0)
+    assert wait_for(lambda: _alive(child))
     parent.send_signal(signal.SIGKILL)
     parent.wait()
-    assert wait_for(lambda: not _alive(child), 10.0), "the plant outlived its parent"
+    assert wait_for(lambda: not _alive(child)), "the plant outlived its parent"
 
 
 def _alive(pid: int) -> bool:

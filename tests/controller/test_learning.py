@@ -11,13 +11,13 @@ import pytest
 
 from controller.direct import solve_lqr_direct
 from controller.hiloc import HILOC, HILOCSettings
-from controller.learning import (ARM_THETA, ArmLearner, LinearLearner, base_to_params, load_params_file,
-                                 save_params_file, theta_of)
+from controller.learning import ARM_THETA, ArmLearner, LinearLearner, base_to_params, theta_of
 from controller.problem import ArmDiscreteModel, ArmReachProblem, LinearModel, LQRProblem
 from harness.inprocess import LTIPlant, run_method
 from plants.arm import ArmModel
 from plants.lti import LTIFamily
 from plants.params import NOMINAL, TRUE, X0
+from plants.params_file import load_params_file, save_params_file
 
 DT = 1e-3
 COUNT = 2 * math.pi / 4096      # one 12-bit encoder count

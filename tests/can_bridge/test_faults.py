@@ -9,10 +9,10 @@ import math
 import numpy as np
 import pytest
 
-from can_bridge.wire import codec
-from can_bridge.faults import (FaultyPort, KINDS, RigFaults, Recorder, _Active, parse_fault,
+from can_bridge.faults import (FaultyPort, KINDS, RigFaults, Recorder, Active, parse_fault,
                                parse_faults)
 from can_bridge.rig import PlantProcess, open_rig, rig_for
+from can_bridge.wire import codec
 from harness.config import Config, from_dict, load_config
 from harness.log.channels import frame_tuples
 from harness.trial import FrameBuffer
@@ -78,14 +78,14 @@ def test_every_kind_has_a_layer_and_a_usable_default():
 
 
 def test_the_selector_every_count_and_p():
-    a = _Active(parse_fault("drop:rpdo1,steps=10-39,every=5,count=3"), 1e-3)
+    a = Active(parse_fault("drop:rpdo1,steps=10-39,every=5,count=3"), 1e-3)
     a.new_trial(0)
     assert [j for j in range(100) if a.fires(0, j)] == [14, 19, 24]
-    assert not _Active(parse_fault("drop:rpdo1,trials=2"), 1e-3).fires(1, 0)
+    assert not Active(parse_fault("drop:rpdo1,trials=2"), 1e-3).fires(1, 0)
     # p: a stream of its own per (seed, fault, trial): the same trial gives the same losses
     picks = []
     for seed in (0, 0, 1):
-        a = _Active(parse_fault(f"drop:rpdo1,p=0.3,seed={seed}"), 1e-3)
+        a = Active(parse_fault(f"drop:rpdo1,p=0.3,seed={seed}"), 1e-3)
         a.new_trial(4)
         picks.append([j for j in range(200) if a.fires(4, j)])
     assert picks[0] == picks[1] != picks[2]
@@ -417,3 +417,33 @@ def test_a_resumed_session_counts_fault_trials_from_the_logs_first(tmp_path, vir
     res = Session.resume(part.path, out=lambda *_: None, max_trials=3).run()
     inj = [(m["trial"], m["step"]) for _, m in open_log(res.path).topic("/fault/injected")]
     assert inj == [(2, 5), (2, 6), (2, 7)]
+
+
+# ---------------------------------------------------------------------------- a new kind
+
+@pytest.fixture
+def mirror_kind():
+    """A kind that is not in the repository: one class, registered; nothing else edited."""
+    from can_bridge.faults.kinds import AngleKind
+    from can_bridge.faults.spec import register
+
+    @register
+    class Mirror(AngleKind):
+        name, doc = "mirror", "the angle read the other way round"
+
+        def angle(self, a, angle):
+            return -angle
+
+    yield Mirror
+    del KINDS["mirror"]
+
+
+def test_a_new_kind_is_one_class(mirror_kind, virtual_bus):
+    spec = rig_for(virtual_bus, faults=parse_faults(["mirror:encoder2,steps=0-9"]), truth=True)
+    frames = FrameBuffer()
+    with open_rig(spec, on_frame=frames) as rig:
+        rec, _, truth, _, inj = Run(rig, frames)(20)
+    counts = np.array([codec.angle_to_counts(v) for v in truth["x"][:, 1]])
+    assert np.array_equal(rec.enc_raw[0:10, 1], (-counts[0:10]) % 4096)
+    assert np.array_equal(rec.enc_raw[10:20, 1], counts[10:20])
+    assert [r["step"] for r in inj if r["kind"] == "mirror"] == list(range(10))

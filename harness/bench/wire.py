@@ -1,4 +1,4 @@
-"""Wire benchmarks: `python -m can_bridge.bench [codec|wire|realtime|estimator|all] [--bus SPEC]`.
+"""Wire benchmarks: `python -m harness.bench.wire [codec|wire|realtime|estimator|all] [--bus SPEC]`.
 
     codec      encode + decode of every hot-path frame: struct codec vs cantools (per frame)
     wire       lockstep closed loop, per step: with a null plant (no FMU; the per-step wire
@@ -10,13 +10,15 @@
                probe process (can_bridge.rt_probe) that measures the host's own pauses;
                --sync kernel|loop, --rx inline|thread, --trim S: the [wire] fields;
                --strict: the default watchdogs (an abort is what a session would see)
+    faults     per-step wall time p50 of lockstep runs without the fault layer and with it
+               installed (one fault of each plant-side layer, windows that never open)
     estimator  velocity-estimate error against the FMU's true qd (in-process ground truth)
                during the PD demo, for several estimators and bandwidths
 
 For a bus other than virtual the plant runs as a separate process (`hil plant`), as it
 would in a HIL set-up; on vcan0 inside the UML guest:
 
-    ../shared/uml-vcan/run-in-uml-vcan.sh .venv/bin/python -m can_bridge.bench all --bus socketcan:vcan0
+    ../shared/uml-vcan/run-in-uml-vcan.sh .venv/bin/python -m harness.bench.wire all --bus socketcan:vcan0
 
 Results print as a table and, with --json, as JSON. No assertions: this machine is
 shared and noisy; compare ratios and orders of magnitude.
@@ -31,14 +33,25 @@ from typing import Optional
 
 import numpy as np
 
+from can_bridge.device.plant_node import PlantNode
+from can_bridge.device.truth import TruthRecorder
+from can_bridge.faults import parse_faults
+from can_bridge.host import set_scheduling
+from can_bridge.master.controller_node import ControllerNode
+from can_bridge.master.kernel_sync import epoch_offset
+from can_bridge.rig import open_rig, rig_for
+from can_bridge.rt_probe import Witness, sync_times
+from can_bridge.wire import codec
+from can_bridge.wire.bus import parse_spec
 from can_bridge.wire.settings import EstimatorName, RxPath, Scheduling, Sensing, SyncSource, Timing
+from controller.pd import PDStep
 from plants.fields import choices
+from plants.params import X0
 
 
 def bench_codec(n: int = 20000) -> dict:
     import cantools
     from importlib import resources
-    from can_bridge.wire import codec
 
     db = cantools.database.load_file(str(resources.files("can_bridge") / "arm.dbc"))
     rp = db.get_message_by_frame_id(codec.DRIVE_RPDO_IDS[0])
@@ -81,8 +94,6 @@ def _rig(bus: str, period: float = 1e-3, null: bool = False, wire: Optional[dict
     measured here, not the watchdogs: a host hiccup of > 10 periods would otherwise fault
     the drives (RPDO timeout, SYNC loss) and end the measurement, hence the huge watchdog
     times (unless `strict`: the [wire] defaults)."""
-    from can_bridge.rig import open_rig, rig_for
-    from plants.params import X0
 
     relax = {} if strict else {"rpdo_timeout": 100000}
     patient = {} if strict else {"sync_loss_cycles": 100000}
@@ -105,7 +116,6 @@ def _pcts(a: np.ndarray, scale: float = 1e6) -> dict:
 
 
 def bench_wire(bus: str, n: int = 3000) -> dict:
-    from plants.params import X0
 
     zero = np.zeros(3)
 
@@ -136,9 +146,6 @@ def bench_wire(bus: str, n: int = 3000) -> dict:
 def bench_realtime(bus: str, seconds: float = 10.0, period: float = 1e-3, *, sync: str = "auto",
                    rx: str = "inline", trim: float = 0.0, spin: float = 2e-4,
                    strict: bool = False, probe: bool = True) -> dict:
-    from can_bridge.wire.bus import parse_spec
-    from controller.pd import PDStep
-    from plants.params import X0
 
     spec = parse_spec(bus)
     wire = {"sync": sync, "rx": rx, "sync_trim": trim, "spin": spin}
@@ -148,7 +155,6 @@ def bench_realtime(bus: str, seconds: float = 10.0, period: float = 1e-3, *, syn
     n = int(round(seconds / period))
     try:
         if spec.is_socketcan:
-            from can_bridge.rt_probe import Witness
             witness = Witness(spec.channel)
         if probe:
             probe_proc = _start_probe(seconds + 0.5)
@@ -171,8 +177,6 @@ def bench_realtime(bus: str, seconds: float = 10.0, period: float = 1e-3, *, syn
         out["sync_lateness_us"] = _pcts(rec.sync_lateness)
     wit_t = None
     if witness is not None:
-        from can_bridge.master.kernel_sync import epoch_offset
-        from can_bridge.rt_probe import sync_times
         ts, counters = sync_times(witness.take())
         witness.close()
         wit_t = ts - epoch_offset()      # on the loop's (and the probe's) clock
@@ -239,11 +243,6 @@ def bench_estimator(seconds: float = 4.0, period: float = 1e-3) -> dict:
     trajectory). Reported: RMS and max |qd_est - qd_true| over the run, during the step
     response (0.5-1.5 s, lag dominates) and while settling (2-4 s, quantisation noise
     dominates); holding x0 at rest the counts are constant and the error is 0."""
-    from can_bridge.master.controller_node import ControllerNode
-    from can_bridge.device.plant_node import PlantNode
-    from can_bridge.device.truth import TruthRecorder
-    from controller.pd import PDStep
-    from plants.params import X0
 
     n = int(round(seconds / period))
     E = EstimatorName
@@ -287,15 +286,35 @@ def bench_estimator(seconds: float = 4.0, period: float = 1e-3) -> dict:
     return {"seconds": seconds, "true_qd_peak_rad_s": peak, "rows": rows}
 
 
+def bench_faults(steps: int = 2000, rounds: int = 5, bus: str = "virtual:fault-bench") -> dict:
+    """Per-step wall time p50 (us) of lockstep runs with no fault layer and with the layer
+    installed (one fault of each plant-side layer, windows that never open), alternated in
+    one process."""
+
+    never = ({"kind": "drop", "target": "all", "trials": 10 ** 9},
+             {"kind": "bias", "target": "encoder", "counts": 1, "trials": 10 ** 9},
+             {"kind": "gain", "target": "drive", "gain": 1.1, "trials": 10 ** 9})
+    out: dict = {"none": [], "layer": []}
+    zero = np.zeros(3)
+    for r in range(rounds):
+        for name, faults in (("none", ()), ("layer", never)):
+            spec = rig_for(f"{bus}-{r}-{name}", faults=parse_faults(faults))
+            with open_rig(spec) as rig:
+                rig.ctl.reset_plant(spec.x0)
+                rec = rig.ctl.run(lambda j, x: zero, steps)
+                out[name].append(np.diff(rec.t_sync) * 1e6)
+    return {f"{k}_step_p50_us": float(np.median(np.concatenate(v))) for k, v in out.items()}
+
+
 def _print(title: str, d: dict) -> None:
     print(f"== {title}")
     print(json.dumps(d, indent=1, default=str))
 
 
 def main(argv: Optional[list[str]] = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m can_bridge.bench", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m harness.bench.wire", description=__doc__.split("\n")[0])
     p.add_argument("what", nargs="?", default="all",
-                   choices=("codec", "wire", "realtime", "estimator", "all"))
+                   choices=("codec", "wire", "realtime", "faults", "estimator", "all"))
     p.add_argument("--bus", default="virtual")
     p.add_argument("--steps", type=int, default=3000, help="steps of the lockstep benchmark")
     p.add_argument("--seconds", type=float, default=10.0, help="length of the real-time run")
@@ -311,7 +330,6 @@ def main(argv: Optional[list[str]] = None) -> int:
                    help="scheduling policy of both processes (see can_bridge.host.set_scheduling)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
-    from can_bridge.host import set_scheduling
     set_scheduling(args.sched)
     results = {}
     if args.what in ("codec", "all"):
@@ -322,6 +340,8 @@ def main(argv: Optional[list[str]] = None) -> int:
         results["realtime"] = bench_realtime(args.bus, args.seconds, sync=args.sync, rx=args.rx,
                                              trim=args.trim, spin=args.spin, strict=args.strict,
                                              probe=not args.no_probe)
+    if args.what in ("faults", "all") and args.bus == "virtual":
+        results["faults"] = bench_faults()
     if args.what in ("estimator", "all") and args.bus == "virtual":
         results["estimator"] = bench_estimator()
     if args.json:

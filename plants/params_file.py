@@ -1,0 +1,52 @@
+"""The file a learned model is kept in (controller.learning writes it, [model] params_file
+reads it): a small JSON file of arm parameter overrides, checked against the parameter
+table beside it (plants.params)."""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from plants.params import PARAMETER_NAMES
+
+FORMAT = "hil-oc model parameters"
+VERSION = 1
+
+
+def save_params_file(path: str | Path, overrides: dict, **info) -> None:
+    """A learned model as a small JSON file: {"format", "version", "params": {NAME: value}}
+    plus `info` (std, residual, trials; informative, not read back)."""
+    unknown = sorted(set(overrides) - set(PARAMETER_NAMES))
+    if unknown:
+        raise ValueError(f"params file: unknown arm parameter {unknown[0]!r}")
+    body = {"format": FORMAT, "version": VERSION,
+            "params": {k: float(v) for k, v in overrides.items()}, **info}
+    Path(path).write_text(json.dumps(body, indent=1, sort_keys=False, default=float) + "\n")
+
+
+def load_params_file(path: str | Path) -> dict[str, float]:
+    """The parameter overrides of a learned-model file, {NAME: value}; ValueError naming the
+    file and what is wrong otherwise. Semantics: applied on top of the [model] preset,
+    before the [model] params table (explicit overrides win)."""
+    p = Path(path)
+    try:
+        body = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"params file {p}: not found") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"params file {p}: not a JSON file ({exc})") from None
+    if not isinstance(body, dict) or body.get("format") != FORMAT:
+        raise ValueError(f"params file {p}: expected a {FORMAT!r} file")
+    if body.get("version") != VERSION:
+        raise ValueError(f"params file {p}: expected version {VERSION}, got {body.get('version')!r}")
+    params = body.get("params")
+    if not isinstance(params, dict):
+        raise ValueError(f"params file {p}: expected a 'params' table")
+    out = {}
+    for k, v in params.items():
+        if k not in PARAMETER_NAMES:
+            raise ValueError(f"params file {p}: unknown arm parameter {k!r}")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f"params file {p}: parameter {k}: expected a finite number, got {v!r}")
+        out[k] = float(v)
+    return out

@@ -1,0 +1,83 @@
+"""The method registry (harness.methods): the built-ins, and a method from a package that is
+not this repository's, installed the way a user would (pip, its entry point), run with
+`hil run --method` and judged with `hil test`."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from harness import methods
+from harness.config import ConfigError, from_dict
+from plants.errors import UserError
+
+FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "toy_method"
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_the_built_ins_are_the_papers_methods():
+    reg = methods.registry()
+    assert list(reg)[:4] == ["hiloc", "ff", "fb", "rti"]
+    assert [reg[n].uses_alg1 for n in ("hiloc", "ff", "fb", "rti")] == [False, True, True, True]
+    assert methods.label("hiloc") == "HIL-OC" and methods.label("unknown") == "unknown"
+
+
+def test_an_unknown_method_is_a_one_line_error():
+    with pytest.raises(ConfigError, match=r"config method\.name: expected one of hiloc, ff, fb, rti.*'magic'"):
+        from_dict({"method": {"name": "magic"}})
+    with pytest.raises(UserError, match="method 'magic': expected one of"):
+        methods.entry("magic")
+
+
+@pytest.fixture(scope="module")
+def toy_site(tmp_path_factory) -> Path:
+    """The toy package installed with pip into a folder of its own (not into this venv)."""
+    site = tmp_path_factory.mktemp("site")
+    src = tmp_path_factory.mktemp("src") / "toy_method"
+    shutil.copytree(FIXTURE, src)     # pip builds in the source folder: not in the repository
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
+                    "--no-index", "--target", str(site), str(src)],
+                   check=True, cwd=src, env={**os.environ, "PIP_NO_CACHE_DIR": "1"})
+    assert (site / "toy_method" / "__init__.py").is_file()
+    return site
+
+
+def _hil(site: Path, *args, cwd: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), str(ROOT)])}
+    return subprocess.run([sys.executable, "-m", "harness.cli", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=600)
+
+
+def test_a_method_from_an_installed_package_runs_and_is_judged(toy_site, tmp_path):
+    cfg = tmp_path / "toy.toml"
+    cfg.write_text('[task]\nT = 0.1\n[method]\nname = "toy"\noptions = {torque = 0.05, trials = 2}\n')
+    r = _hil(toy_site, "run", "--config", str(cfg), "--out", str(tmp_path), "--name", "toy", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    r = _hil(toy_site, "analyze", str(tmp_path / "toy.mcap"), "--json", str(tmp_path / "toy.json"),
+             cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((tmp_path / "toy.json").read_text())
+    # the log says which method ran and that it decided when to stop
+    assert len(summary["trials"]) == 2 and summary["stopped"] == "toy: trials done"
+    assert any(e[0] == "start" and e[1].startswith("toy on virtual") for e in summary["events"])
+
+    scen = tmp_path / "scenario.toml"
+    scen.write_text('[scenario]\nname = "toy"\n[task]\nT = 0.1\n'
+                    '[method]\nname = "toy"\noptions = {trials = 2}\n'
+                    '[[expect]]\nkind = "completes"\ntrials = 2\n'
+                    '[[expect]]\nkind = "log_readable"\n')
+    r = _hil(toy_site, "test", str(scen), "--out", str(tmp_path / "tests"), cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "PASS" in r.stdout
+
+
+def test_without_the_package_the_name_is_refused(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "harness.cli", "run", "--method", "toy"], cwd=tmp_path,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True)
+    assert r.returncode != 0 and "Traceback" not in r.stderr
+    assert "method.name: expected one of hiloc, ff, fb, rti, got 'toy'" in r.stderr
