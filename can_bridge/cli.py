@@ -15,6 +15,9 @@ import signal
 import sys
 from typing import Optional
 
+from can_bridge import host
+from can_bridge.host import set_scheduling
+from can_bridge.rig import PlantProcess
 from can_bridge.wire.settings import AnswerOrder, PlantSettings, Scheduling, SetpointTiming
 from plants.errors import UserError, run_command
 from plants.fields import choices
@@ -87,7 +90,6 @@ def register(subparsers) -> None:
 
 
 def _spec(args):
-    from can_bridge.rig import PlantProcess
 
     if args.spec_json:
         return PlantProcess.from_json(args.spec_json)
@@ -103,9 +105,7 @@ def _spec(args):
 
 
 def cmd_plant(args) -> int:
-    from can_bridge.host import set_scheduling
 
-    from can_bridge import host
 
     spec = _spec(args)
     parent = os.environ.get("HIL_PARENT_PID")

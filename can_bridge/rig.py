@@ -22,25 +22,22 @@ import os
 import signal
 import subprocess
 import sys
-from typing import TYPE_CHECKING, Optional
+from typing import Optional
 
 import numpy as np
 
+from can_bridge.device.plant_node import PlantNode
+from can_bridge.device.truth import TruthRecorder, TruthTap
+from can_bridge.faults import FaultLayer, RigFaults, rig_faults
+from can_bridge.master.controller_node import ControllerNode
 from can_bridge.wire.bus import FrameHook, parse_spec
 from can_bridge.wire.settings import PlantSettings, Scheduling, SetpointTiming, WireSettings
 from plants.errors import UserError
 from plants.params import X0
 
-if TYPE_CHECKING:
-    from can_bridge.master.controller_node import ControllerNode
-    from can_bridge.device.plant_node import PlantNode
-    from can_bridge.faults import RigFaults
-    from can_bridge.device.truth import TruthRecorder, TruthTap
-
 
 class NullPlant:
     """A plant without physics (x stays where it is): isolates the wire's cost."""
-
     def __init__(self, step: float = 1e-3) -> None:
         self.step_size = step
         self.time = 0.0
@@ -62,7 +59,6 @@ class NullPlant:
 @dataclass(frozen=True)
 class PlantProcess:
     """Everything a stand-in plant node is made from (what a `hil plant` child receives)."""
-
     bus: str
     period: float = 1e-3
     plant: PlantSettings = field(default_factory=PlantSettings)
@@ -99,7 +95,6 @@ class PlantProcess:
 
     def node(self, on_step=None, on_frame: Optional[FrameHook] = None):
         """The PlantNode of this specification (not started)."""
-        from can_bridge.device.plant_node import PlantNode
 
         p = self.plant
         node = PlantNode(self.bus, NullPlant(self.period) if self.null_plant else None,
@@ -119,7 +114,6 @@ class PlantProcess:
 
             node.encoders.hook = invalid
         if self.faults:
-            from can_bridge.faults import FaultLayer
             FaultLayer.from_process(self).install(node)
         return node
 
@@ -157,7 +151,6 @@ def stop_plant_process(proc: subprocess.Popen, timeout: float = 5.0) -> int:
 @dataclass(frozen=True)
 class RigSpec:
     """A rig: how to talk to the arm, the stand-in hardware, the control period and x0."""
-
     wire: WireSettings = field(default_factory=WireSettings)
     plant: PlantSettings = field(default_factory=PlantSettings)
     period: float = 1e-3
@@ -223,8 +216,6 @@ class Rig:
 
 def open_rig(spec: RigSpec, on_frame: Optional[FrameHook] = None) -> Rig:
     """Bring the rig up (see the module docstring); a clear UserError if it cannot be."""
-    from can_bridge.master.controller_node import ControllerNode
-
     w = spec.wire
     bus = parse_spec(w.bus)
     if bus.is_virtual and not w.start_plant:
@@ -233,7 +224,6 @@ def open_rig(spec: RigSpec, on_frame: Optional[FrameHook] = None) -> Rig:
     try:
         fault_log = None
         if spec.faults:
-            from can_bridge.faults import rig_faults
             rig.faults, fault_log = rig_faults(spec, bus.is_virtual)
         if bus.is_virtual:
             # lockstep: the stand-in answers in the controller's thread (no hand-over per step)
@@ -243,7 +233,6 @@ def open_rig(spec: RigSpec, on_frame: Optional[FrameHook] = None) -> Rig:
             if rig.faults is not None:
                 rig.faults.layer = rig.plant.faults
             if spec.truth:
-                from can_bridge.device.truth import TruthRecorder
                 rig.truth = TruthRecorder(rig.plant)
         elif w.start_plant:
             rig.proc = start_plant_process(spec.plant_process(bus.text, truth_stream=spec.truth,
@@ -259,7 +248,6 @@ def open_rig(spec: RigSpec, on_frame: Optional[FrameHook] = None) -> Rig:
                        busy_wait=w.busy_wait, answer_reserve=w.answer_reserve,
                        on_frame=on_frame)
         if rig.proc is not None and spec.truth:   # truth from the plant's frames, as tapped
-            from can_bridge.device.truth import TruthTap
             rig.truth = options["on_frame"] = TruthTap(on_frame)
         rig.ctl = ControllerNode(bus, **{**options, **spec.controller})
         try:

@@ -35,8 +35,6 @@ from pathlib import Path
 
 import numpy as np
 from scipy.linalg import logm
-from scipy.optimize import lsq_linear
-from scipy.signal import butter, sosfiltfilt
 
 from controller.problem import ArmDiscreteModel, LinearModel
 from plants.arm import BASE_NAMES, ArmModel
@@ -62,6 +60,8 @@ def low_pass(a: np.ndarray, dt: float, fc: float | None) -> np.ndarray:
     """Zero-phase 4th-order Butterworth low-pass at fc Hz along axis 0 (None: unfiltered)."""
     if fc is None:
         return a
+    from scipy.signal import butter, sosfiltfilt   # lazy: scipy.signal costs ~0.5 s at start-up
+
     sos = butter(4, fc, fs=1.0 / dt, output="sos")
     return sosfiltfilt(sos, a, axis=0, padtype="odd", padlen=min(len(a) - 1, int(3 / (fc * dt))))
 
@@ -223,6 +223,7 @@ class ArmLearner:
         R = np.linalg.cholesky(A).T          # A = R'R: min |R th - R^-T b|^2 is the same problem
         rhs = np.linalg.solve(R.T, b)
         upper = np.full(len(b), np.inf)
+        from scipy.optimize import lsq_linear   # lazy: scipy.optimize is heavy at start-up
         res = lsq_linear(R, rhs, bounds=(lower, upper), method="bvls", tol=1e-12)
         th = res.x
         sse = [float(th @ self.G[i, r] @ th - 2 * th @ self.g[i, r] + self.uu[i, r]) for r in range(3)]

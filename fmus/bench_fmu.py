@@ -22,6 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
+from fmus.build import build_fmu_report
+from fmus.runtime import INPUTS, STATE, ArmFMU
+
 
 def _torque(k: int) -> tuple[float, float, float]:
     t = k * 1e-3
@@ -34,7 +37,6 @@ def _summary(ns: list[int]) -> tuple[float, float]:
 
 
 def bench_steps(steps: int = 4000, warmup: int = 200) -> dict[str, tuple[float, float]]:
-    from fmus.runtime import INPUTS, STATE, ArmFMU
 
     clock = time.perf_counter_ns
     torques = [_torque(k) for k in range(steps + warmup)]
@@ -85,7 +87,6 @@ def bench_steps(steps: int = 4000, warmup: int = 200) -> dict[str, tuple[float, 
 
 
 def bench_build() -> float:
-    from fmus.build import build_fmu_report
 
     with tempfile.TemporaryDirectory(prefix="hil-fmu-bench-") as tmp:
         _, seconds = build_fmu_report(force=True, output=Path(tmp) / "three_link_arm.fmu")

@@ -11,8 +11,12 @@ import argparse
 import math
 import time
 
+from fmus.bench_fmu import main
+from fmus.build import INTERNAL_STEP, build_fmu_report, ensure_fmu
+from fmus.fmu_file import read_arm_model_description
+from fmus.runtime import ArmFMU, check_step
 from plants.errors import UserError
-from plants.params import parse_overrides
+from plants.params import NOMINAL, parse_overrides
 
 
 def register(subparsers) -> None:
@@ -43,7 +47,6 @@ def register(subparsers) -> None:
 
 
 def _cmd_build(args: argparse.Namespace) -> int:
-    from fmus.build import build_fmu_report
 
     path, seconds = build_fmu_report(force=args.force)
     if seconds is None:
@@ -54,9 +57,6 @@ def _cmd_build(args: argparse.Namespace) -> int:
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
-    from fmus.build import ensure_fmu
-    from fmus.fmu_file import read_arm_model_description
-    from plants.params import NOMINAL
 
     path = ensure_fmu()
     md = read_arm_model_description(path)
@@ -94,8 +94,6 @@ def _parse_torque(text: str) -> list[float]:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from fmus.build import INTERNAL_STEP
-    from fmus.runtime import ArmFMU, check_step
 
     tau = _parse_torque(args.torque)
     params = parse_overrides(args.param)
@@ -124,6 +122,5 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from fmus.bench_fmu import main
 
     return main(steps=args.steps, build=args.build)

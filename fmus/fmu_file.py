@@ -24,6 +24,7 @@ from pathlib import Path
 
 from fmus import build as _build
 from plants.errors import UserError
+from plants.params import PARAMETERS
 
 _EXPECTED = "an FMI 3.0 Co-Simulation FMU (a zip archive) built by fmus/build.py"
 
@@ -34,7 +35,6 @@ def _one_line(text: object) -> str:
 
 def expected_layout() -> list[tuple[str, int, str, str]]:
     """(name, valueReference, causality, type) of every variable the harness uses, in order."""
-    from plants.params import PARAMETERS
 
     b = _build
     out = [("time", b.VR_TIME, "independent", "Float64")]

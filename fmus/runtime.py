@@ -49,6 +49,7 @@ import numpy as np
 from fmus import build as _build
 from fmus.fmu_file import _FMUFile, _one_line, _verify_library
 from plants.errors import UserError
+from plants.params import PARAMETER_NAMES, TRUE
 
 _log = logging.getLogger(__name__)
 
@@ -83,8 +84,7 @@ class ArmFMU:
         self.log: collections.deque = collections.deque(maxlen=50)
         self._nlog = 0
         if path is None:
-            from fmus.build import ensure_fmu
-            path = ensure_fmu()
+            path = _build.ensure_fmu()
         self.path = Path(path)
         fmu = _FMUFile(self.path)
         md = fmu.md
@@ -103,7 +103,6 @@ class ArmFMU:
 
     # ---- setup ------------------------------------------------------------------------
     def _check_params(self, params) -> dict[str, float]:
-        from plants.params import PARAMETER_NAMES, TRUE
 
         if params is None:
             return {}

@@ -31,6 +31,7 @@ from can_bridge.host import freeze_heap
 from can_bridge.rig import open_rig
 from controller.homing import HomingError
 from controller.method import LearningMethod, Method, TimedPolicy
+from fmus.build import ensure_fmu
 from harness.config import Config, from_dict
 from harness.homing import prepare_start, start_check
 from harness.log.analyze import open_log
@@ -132,7 +133,6 @@ class Session:
         offline_s = time.perf_counter() - t
         for tr in self.replay:   # resume: the same decisions from the same measurements
             method.finish_trial(tr["X"], tr["U"])
-        from fmus.build import ensure_fmu
         fmu_path = Path(cfg.plant.fmu) if cfg.plant.fmu else ensure_fmu()
         import zipfile
         with zipfile.ZipFile(fmu_path) as z:

@@ -100,8 +100,10 @@ from can_bridge.wire import od as objects   # "od" is the name canopen gives its
 from can_bridge.device.cia402 import Drive402, State
 from can_bridge.device.encoders import Encoders
 from can_bridge.wire.node import CanNode
+from can_bridge.wire.ports import PacedPort, SocketcanPort, make_port
 from can_bridge.device.plant_services import PdoChannel, PlantServices
 from can_bridge.wire.settings import AnswerOrder, SetpointTiming
+from fmus.runtime import ArmFMU
 from plants.errors import UserError
 
 log = logging.getLogger(__name__)
@@ -223,7 +225,6 @@ class PlantNode(PlantServices, CanNode):
         self._lock = threading.RLock()
         self._owns_plant = plant is None
         if plant is None:
-            from fmus.runtime import ArmFMU
             plant = ArmFMU(path=fmu, params=params, step=self.period)
         self.plant = plant
         self.x0 = None if x0 is None else np.asarray(x0, dtype=float).reshape(6)
@@ -262,7 +263,6 @@ class PlantNode(PlantServices, CanNode):
             # guest pauses for 0.3 s) answers its queued SYNCs late instead of losing them
             super().__init__(bus, hot_ids, svc_ids, on_frame, rcvbuf=RCVBUF)
             if paced:   # wakes for SYNC only (see the module docstring)
-                from can_bridge.wire.ports import PacedPort, SocketcanPort, make_port
                 self._data_bus = canbus.open_bus(self.spec, data_ids, rcvbuf=RCVBUF)
                 data = make_port(self._data_bus)
                 if isinstance(self.port, SocketcanPort) and isinstance(data, SocketcanPort):

@@ -14,10 +14,10 @@ from can_bridge.faults.spec import Kind, fixed, frame_ids, register, units
 from can_bridge.wire import codec
 from plants.errors import UserError
 from plants.kinded import bool_rule, number_rule, one_of_rule
+from plants.params import PARAMETER_NAMES
 
 
 def _param_name(v):
-    from plants.params import PARAMETER_NAMES
     if v not in PARAMETER_NAMES:
         raise ValueError(f"expected an arm parameter ({', '.join(PARAMETER_NAMES)}), got {v!r}")
     return v
@@ -224,7 +224,6 @@ class Parity(EncoderKind):
 
 class AngleKind(EncoderKind):
     """A changed angle, recorded with its change in counts."""
-
     def encoder(self, a, s, layer):
         before = s.angle
         s.angle = self.angle(a, s.angle) % codec.COUNTS_PER_REV

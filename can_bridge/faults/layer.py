@@ -15,6 +15,7 @@ from typing import Optional
 from can_bridge.faults.port import FaultyPort
 from can_bridge.faults.spec import INF, FaultSpec, parse_faults
 from plants.errors import UserError
+from plants.params import TRUE
 
 
 class Active:
@@ -85,7 +86,6 @@ class Recorder:
 
 class FaultLayer:
     """The plant side's faults (wire, encoder, drive, plant); see the module docstring."""
-
     def __init__(self, specs, period: float, first_trial: int = 0,
                  record: Optional[Recorder] = None) -> None:
         self.specs = parse_faults(specs)
@@ -168,7 +168,6 @@ class FaultLayer:
         return self.step
 
     def _apply_params(self, plant) -> None:
-        from plants.params import TRUE
         if not hasattr(self, "_base_params"):
             self._base_params = dict(plant.params)
         params = dict(self._base_params)

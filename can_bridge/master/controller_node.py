@@ -91,9 +91,10 @@ from can_bridge.device.cia402 import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, C
 from can_bridge.master.cia402_master import DriveError
 from can_bridge.master.estimator import Unwrapper, make_estimator
 from can_bridge.wire.node import CanNode
+from can_bridge.wire.ports import SocketcanPort
 from can_bridge import host
 from can_bridge.host import thread_scheduling
-from can_bridge.wire.record import RunRecord
+from can_bridge.wire.record import MissReason, RunRecord
 from can_bridge.wire.settings import (EstimatorName, RxPath, Scheduling, Sensing, SetpointTiming,
                                  SyncSource, Timing)
 from can_bridge.master.sync_loop import Abort, run_loop
@@ -116,7 +117,6 @@ def _enum(enum, value, what: str):
 def _whose(rec: RunRecord, code: Optional[int], rpdo_timeout: int, period: float) -> str:
     """A drive's watchdog fault, explained from the run's own record: whose lateness starved
     it (the controller's misses, its SYNC's gaps) or that the controller was on time."""
-    from can_bridge.wire.record import MissReason
     j = int(np.count_nonzero(np.isfinite(rec.t_sync))) - 1    # the step of the abort
     if code == codec.EMCY_RPDO_TIMEOUT:
         lo = max(0, j - rpdo_timeout - 2)
@@ -563,8 +563,7 @@ class ControllerNode(CanNode):
         # ours only where the kernel sends it: a send from this process is logged as it leaves
         periodic = codec.HEARTBEAT_IDS + (() if threaded else (codec.MASTER_HEARTBEAT_ID,))
         if on:
-            from can_bridge.master.kernel_sync import STREAM_IDS
-            self.refilter(self.hot_ids + periodic + (STREAM_IDS if kernel else ()),
+            self.refilter(self.hot_ids + periodic + (kernel_sync.STREAM_IDS if kernel else ()),
                           sdo + codec.EMCY_IDS)
         else:
             self.refilter(self.hot_ids, self.svc_ids)
@@ -577,17 +576,14 @@ class ControllerNode(CanNode):
                 task.start()
 
     def _kernel_capable(self) -> bool:
-        from can_bridge.master.kernel_sync import bcm_available
-        from can_bridge.wire.ports import SocketcanPort
-        return isinstance(self.port, SocketcanPort) and bcm_available()
+        return isinstance(self.port, SocketcanPort) and kernel_sync.bcm_available()
 
     def _kernel_sync(self):
         """The kernel's SYNC for a real-time run, or None: the loop sends SYNC itself."""
         if self.sync == SyncSource.LOOP or not self._kernel_capable():
             return None
         if self._ksync is None:
-            from can_bridge.master.kernel_sync import KernelSync
-            self._ksync = KernelSync(self.spec, self.period, self.sync_trim, self.rcvbuf,
+            self._ksync = kernel_sync.KernelSync(self.spec, self.period, self.sync_trim, self.rcvbuf,
                                      self.measure_timeout, poll=self.spin > 0)
         return self._ksync
 

@@ -44,7 +44,9 @@ def test_closed_loop_4s_at_1khz_exact_frames_and_settles(wire):
               "lost_readings"):
         assert rec.frames_rx[k] == 0, k
     assert rec.frames_rx["total"] == 6 * (n + 1) + rec.frames_rx["heartbeat"]   # the nodes' 5 Hz
-    # the plant's side: every SYNC stepped once (but the first), no setpoint lost
+    # the plant's side: every SYNC stepped once (but the first), no setpoint lost (its thread
+    # may still be handling the shutdown frames on a loaded host: wait for them, not for time)
+    wait_for(lambda: plant.snapshot_stats()["rpdo_per_drive"] == [n + 2] * 3)
     st = plant.snapshot_stats()
     assert st["sync"] == n + 1 and st["steps"] == n and st["k"] == n
     assert st["rpdo_per_drive"] == [n + 2] * 3          # the opening frame, n setpoints, the shutdown
