@@ -28,6 +28,7 @@ from controller.hiloc import AlphaPolicy, HILOCSettings
 from controller.homing import HomingSettings
 from controller.problem import ArmTask, ModelSettings
 from harness import methods
+from harness.outputs import name_problem
 from plants.errors import UserError
 from plants.fields import Settings, SettingError, number, redefault, table, text
 from plants.params import parse_overrides
@@ -67,7 +68,13 @@ class MethodSettings(HILOCSettings):
 @dataclass(frozen=True)
 class OutputSettings(Settings):
     dir: str = text("logs")
-    name: str = text("")
+    name: str = text("")      # the log's file stem ("": date-time-method)
+
+    def check(self) -> None:
+        if self.name and (why := name_problem(self.name)):
+            raise SettingError("name", why)
+        if "\0" in self.dir:
+            raise SettingError("dir", f"expected a folder, got {self.dir!r}")
 
 
 SECTIONS: dict[str, type[Settings]] = {"task": ArmTask, "model": ModelSettings, "plant": PlantSettings,
@@ -184,6 +191,8 @@ def read_toml(path: str | Path, what: str, where: str, error: type = UserError) 
         raise error(f"{where} {p}: not valid TOML ({exc})") from None
     except UnicodeDecodeError:
         raise error(f"{where} {p}: not a text file") from None
+    except RecursionError:
+        raise error(f"{where} {p}: not valid TOML (nested too deep)") from None
 
 
 def load(path: str | Path | None) -> Config:

@@ -7,12 +7,26 @@ from __future__ import annotations
 import contextlib
 import functools
 import json
+import math
+import re
 import sys
 import threading
 import time
 from pathlib import Path
 
 from plants.errors import UserError
+
+
+SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._+-]{0,127}")
+
+
+def name_problem(name: str) -> str | None:
+    """Why `name` cannot be a log's file stem (None: it can): one path component of letters,
+    digits and . _ + -, so a name never reaches outside its folder."""
+    if SAFE_NAME.fullmatch(name):
+        return None
+    return (f"expected a file name of letters, digits and . _ + - (at most 128, not starting "
+            f"with . or -), got {name!r}")
 
 
 def output_file(path: str) -> Path:
@@ -34,9 +48,24 @@ def prepare_outputs(*dests: str | None) -> None:
             output_file(d)
 
 
+def finite(obj):
+    """obj with every NaN and infinity as None: JSON has no NaN (null means "no value")."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite(v) for v in obj]
+    if hasattr(obj, "dtype") and hasattr(obj, "tolist"):     # numpy scalars and arrays
+        return finite(obj.tolist())
+    return obj
+
+
 def write_json(dest: str, obj, stdout=None, **dump) -> None:
     """JSON to the file `dest` (its folder created), or to `stdout` (default sys.stdout)
-    for "-"."""
+    for "-"; NaN and infinities are written as null (strict JSON)."""
+    obj = finite(obj)
+    dump.setdefault("allow_nan", False)
     if dest == "-":
         out = stdout or sys.stdout
         json.dump(obj, out, indent=1, **dump)

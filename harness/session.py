@@ -36,7 +36,7 @@ from harness.config import Config, from_dict
 from harness.homing import prepare_start, start_check
 from harness.log.analyze import open_log
 from harness.log.channels import TOPICS, message_trial
-from harness.log.writer import McapLog, stamp
+from harness.log.writer import LogExists, McapLog, exists_message, stamp
 from harness.methods import build_method, entry as method_entry
 from harness.trial import FrameBuffer, run_trial
 from plants.errors import UserError
@@ -46,6 +46,10 @@ def too_many_missed(filled: int, N: int, fraction: float) -> bool:
     """Real time: a trial with more than `fraction` of its N steps completed after a missed
     deadline (interpolated state, held setpoint) cannot be used ([wire] max_missed_fraction)."""
     return filled > fraction * N
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, handled as an interrupt (drives safe, log closed)."""
 
 
 class SessionAborted(RuntimeError):
@@ -73,6 +77,7 @@ class SessionResult:
     best_cost: float
     interrupted: bool = False
     encode_s: list = field(default_factory=list)   # per trial: the log's encoding and writing [s]
+    stop_signal: int = 0          # interrupted: SIGINT or SIGTERM
 
 
 def say(*args) -> None:
@@ -124,7 +129,7 @@ class Session:
         model = self._model = cfg.make_model()
         path = self.path or self._default_path()
         if path.exists() and not self.overwrite:
-            raise UserError(f"log {path} exists; use --overwrite to replace it")
+            raise LogExists(exists_message(path))
         cache = Path(cfg.output.dir) / ".cache"
         if method_entry(cfg.method.name).uses_alg1:
             self.out(f"{cfg.method.name.upper()}: Algorithm 1 on the model (cached in {cache}) ...")
@@ -138,10 +143,11 @@ class Session:
         with zipfile.ZipFile(fmu_path) as z:
             md = z.read("modelDescription.xml")
         interrupted = False
+        stop_signal = 0
         old_term = signal.getsignal(signal.SIGTERM)
 
         def on_term(signum, frame):
-            raise KeyboardInterrupt
+            raise Terminated
 
         if threading_main():
             signal.signal(signal.SIGTERM, on_term)
@@ -160,9 +166,16 @@ class Session:
                 spec = dataclasses.replace(spec, first_trial=len(self.replay))
             rig = open_rig(spec, on_frame=frames)
             freeze_heap()     # the set-up's objects: never scanned again (see can_bridge.host)
-            log = McapLog(path, cfg.to_toml(), {"method": cfg.method.name, "bus": cfg.wire.bus,
-                                                 "resumed_from": self.resumed_from or "",
-                                                 "started": time.strftime("%Y-%m-%dT%H:%M:%S")}, md)
+            meta = {"method": cfg.method.name, "bus": cfg.wire.bus, "resumed_from": self.resumed_from or "",
+                    "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
+            while True:
+                try:
+                    log = McapLog(path, cfg.to_toml(), meta, md, replace=self.overwrite)
+                    break
+                except LogExists:
+                    if self.path or cfg.output.name:
+                        raise
+                    path = self._default_path()   # a session that took the name just now
             now = time.time_ns()
             log.put("/session/event", now, {"timestamp": stamp(now), "kind": "start",
                                             "text": f"{cfg.method.name} on {cfg.wire.bus}, offline {offline_s:.1f} s"})
@@ -185,10 +198,11 @@ class Session:
                 # the learned model, for a later session's [model] params_file
                 method.learner.save(path.with_suffix(".params.json"))
                 self.out(f"learned model: {path.with_suffix('.params.json')}")
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as exc:
             if log is None:
                 raise
             interrupted = True
+            stop_signal = signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT
             self._settle_quietly(log)
             now = time.time_ns()
             log.put("/session/event", now, {"timestamp": stamp(now), "kind": "interrupted",
@@ -226,7 +240,8 @@ class Session:
                         signal.signal(signal.SIGTERM, old_term)
         best = min((o.cost for o in method.outcomes if o.accepted), default=float("nan"))
         return SessionResult(path, method.outcomes, method.done, method.reason, best, interrupted,
-                             list(log.encode_s) if log is not None else [])
+                             list(log.encode_s) if log is not None else [],
+                             int(stop_signal))
 
     def _one_trial(self, method: Method, rig, frames, problem, log) -> None:
         t = time.perf_counter()

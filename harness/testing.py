@@ -19,15 +19,17 @@ from dataclasses import dataclass, field
 import itertools
 import os
 from pathlib import Path
+import signal
 import socket
+import sys
 import time
 from typing import Optional
 from xml.etree import ElementTree as ET
 
 from harness.config import SECTIONS, ConfigError, from_dict, read_toml
 from harness.log.analyze import open_log
-from harness.outputs import output_file, prepare_outputs, report_stream, write_json
-from harness.session import Session
+from harness.outputs import name_problem, output_file, prepare_outputs, report_stream, write_json
+from harness.session import Session, Terminated, threading_main
 from harness.verdicts import ERROR, FAIL, PASS, Expectation, Verdict, judge, parse_expectation
 from plants.errors import UserError
 
@@ -52,6 +54,7 @@ class ScenarioResult:
     session: str                  # "finished", "aborted: ...", "error: ..."
     output: list[str] = field(default_factory=list)
     verdicts: list[Verdict] = field(default_factory=list)
+    stop_signal: int = 0          # the run was told to stop (SIGINT, SIGTERM) during this one
 
     @property
     def ok(self) -> bool:
@@ -87,6 +90,8 @@ def scenario_from_dict(d: dict, name: str, path: Optional[Path] = None) -> Scena
     nm = head.get("name", name)
     if not isinstance(nm, str) or not nm.strip():
         raise UserError(f"{where} [scenario] name: expected a non-empty string")
+    if why := name_problem(nm):      # it becomes the log's file name under --out
+        raise UserError(f"{where} [scenario] name: {why}")
     return Scenario(nm, str(head.get("description", "")), path, cfg, exps)
 
 
@@ -138,17 +143,21 @@ def run_scenario(sc: Scenario, out_dir: str | Path = "logs/tests", echo=None) ->
 
     t0 = time.perf_counter()
     path = Path(out_dir) / f"{sc.name}.mcap"
+    stop = 0
     try:
         res = Session(cfg, out=out, overwrite=True).run()
         session = "interrupted" if res.interrupted else f"finished: {res.reason}"
         path = res.path
+        stop = res.stop_signal
     except UserError as exc:                 # an abort is an outcome, judged like any other
         session = str(exc)
     except Exception as exc:  # noqa: BLE001 - the suite goes on; every verdict is an ERROR
         session = f"error: {type(exc).__name__}: {exc}"
     wall = time.perf_counter() - t0
-    result = ScenarioResult(sc, path if path.is_file() else None, wall, session, lines)
-    if result.log is None:
+    result = ScenarioResult(sc, path if path.is_file() else None, wall, session, lines, stop_signal=stop)
+    if stop:      # told to stop: not judged (its log is complete as far as it went)
+        result.verdicts = [Verdict(e, ERROR, f"interrupted ({signal.Signals(stop).name})") for e in sc.expect]
+    elif result.log is None:
         result.verdicts = [Verdict(e, ERROR, f"no log: {session}") for e in sc.expect]
     else:
         result.verdicts = judge(open_log(result.log), sc.expect)
@@ -240,7 +249,20 @@ def register(sub) -> None:
     p.add_argument("--judge", metavar="LOG", help="judge this log with the (one) scenario instead of running it")
     p.add_argument("--list", action="store_true", help="list the scenarios and their faults, run nothing")
     p.add_argument("-v", "--verbose", action="store_true", help="show each session's output")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace logs in --out that this run did not write (an earlier run's)")
     p.set_defaults(func=cmd_test)
+
+
+def check_log_names(scenarios: list[Scenario], out_dir: str | Path, overwrite: bool) -> None:
+    """Before anything runs: a log already in `out_dir` (an earlier run's, or anything else
+    of that name) is replaced only when told. (Two scenarios of one name: `collect`.)"""
+    if not overwrite:
+        old = [s.name for s in scenarios if (Path(out_dir) / f"{s.name}.mcap").exists()]
+        if old:
+            more = f" (and {len(old) - 1} more)" if len(old) > 1 else ""
+            raise UserError(f"--out {out_dir}: {old[0]}.mcap{more} exists from an earlier run; "
+                            "use --overwrite to replace, or another --out")
 
 
 def cmd_test(args) -> int:
@@ -265,14 +287,11 @@ def cmd_test(args) -> int:
             if len(scenarios) != 1:
                 raise UserError(f"--judge {args.judge}: give exactly one scenario, got {len(scenarios)}")
             results.append(judge_log(args.judge, scenarios[0]))
+            stop = 0
         else:
-            for s in scenarios:
-                print(f"{s.name} ...", flush=True)
-                r = run_scenario(s, args.out, echo=print if args.verbose else None)
-                bad = sum(not v.ok for v in r.verdicts)
-                print(f"{s.name}: {'ok' if not bad else f'{bad} of {len(r.verdicts)} expectations failed'} "
-                      f"({r.wall_s:.1f} s; {r.session})", flush=True)
-                results.append(r)
+            check_log_names(scenarios, args.out, args.overwrite)
+            stop = _run_all(scenarios, args, results)
+
         wall = time.perf_counter() - t0
         print(table(results, wall))
         if args.junit:
@@ -280,4 +299,47 @@ def cmd_test(args) -> int:
             print(f"wrote {args.junit}")
         if args.json:
             write_json(args.json, as_json(results, wall), stdout)
+    if not args.judge and stop:
+        print(f"hil test: stopped by {signal.Signals(stop).name} after {len(results)} of "
+              f"{len(scenarios)} scenarios", file=sys.stderr, flush=True)
+        return 128 + stop
     return 0 if all(r.ok for r in results) else 1
+
+
+class _Stop(BaseException):
+    """SIGTERM outside a session (which handles its own): not an error of the scenario."""
+
+
+def _run_all(scenarios: list[Scenario], args, results: list[ScenarioResult]) -> int:
+    """Run the scenarios into `results` until done or told to stop (SIGINT, SIGTERM: the
+    one running stops safely, is marked interrupted, and no other starts); the signal."""
+    def on_term(signum, frame):
+        raise _Stop
+
+    old = signal.signal(signal.SIGTERM, on_term) if threading_main() else None
+    try:
+        for s in scenarios:
+            print(f"{s.name} ...", flush=True)
+            try:
+                r = run_scenario(s, args.out, echo=print if args.verbose else None)
+            except (KeyboardInterrupt, _Stop) as exc:   # before its session had a log
+                sig = signal.SIGTERM if isinstance(exc, (Terminated, _Stop)) else signal.SIGINT
+                log = Path(args.out) / f"{s.name}.mcap"
+                results.append(ScenarioResult(s, log if log.is_file() else None, 0.0, "interrupted",
+                                              stop_signal=sig, verdicts=[
+                                                  Verdict(e, ERROR, f"interrupted ({sig.name})") for e in s.expect]))
+                return sig
+            bad = sum(not v.ok for v in r.verdicts)
+            print(f"{s.name}: {'ok' if not bad else f'{bad} of {len(r.verdicts)} expectations failed'} "
+                  f"({r.wall_s:.1f} s; {r.session})", flush=True)
+            results.append(r)
+            if r.stop_signal:
+                return r.stop_signal
+        return 0
+    except KeyboardInterrupt as exc:      # between scenarios
+        return signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT
+    except _Stop:
+        return signal.SIGTERM
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)

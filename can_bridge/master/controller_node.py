@@ -538,7 +538,7 @@ class ControllerNode(CanNode):
                 rec.t0, rec.sync = rec.t_sync[0], "kernel"
             if sync is None:    # the answers after the last step (the log, ground truth)
                 try:
-                    self.port.drain()
+                    self._drain_counted(cnt)
                 except Exception:
                     pass
             self._quiet(False, timing)
@@ -586,6 +586,16 @@ class ControllerNode(CanNode):
             self._ksync = kernel_sync.KernelSync(self.spec, self.period, self.sync_trim, self.rcvbuf,
                                      self.measure_timeout, poll=self.spin > 0)
         return self._ksync
+
+    def _drain_counted(self, cnt: dict) -> None:
+        """Read what is queued after the run; its heartbeats are counted as heartbeats, so the
+        record's totals less its heartbeats are hot-path frames (harness.verdicts)."""
+        quiet = self._quiet_ids
+        while (r := self.port.recv(0.0)) is not None:
+            if r[0] in quiet:
+                cnt["rx_heartbeat"] += 1
+
+    _quiet_ids = frozenset((codec.MASTER_HEARTBEAT_ID,) + codec.HEARTBEAT_IDS)
 
     def _finish(self, rec: RunRecord, cnt: dict, emcy0: int, sync=None) -> None:
         kernel = sync.sent if sync is not None else 0   # SYNCs the kernel sent for us

@@ -34,10 +34,12 @@ FMU's modelDescription.xml.
 """
 from __future__ import annotations
 
+import fcntl
 import json
 import math
 import os
 import pickle
+import stat
 import subprocess
 import sys
 import threading
@@ -178,6 +180,42 @@ def _fsync_dir(d: Path) -> None:
 CHUNK_SIZE = 4 << 20
 
 
+class LogExists(UserError):
+    """The log's file exists and was not to be replaced."""
+
+
+def exists_message(path: Path) -> str:
+    try:
+        st = path.stat()
+        empty = stat.S_ISREG(st.st_mode) and st.st_size == 0
+    except OSError:
+        empty = False
+    what = " (an empty file: a session that died before it wrote anything)" if empty else ""
+    return f"log {path} exists{what}; use --overwrite to replace it"
+
+
+def _claim(path: Path, replace: bool) -> int:
+    """Create the log's file (exclusively, unless `replace`) and lock it for this session's
+    life: the check and the create are one step, and two sessions never write one file. A
+    one-line UserError otherwise. Returns the locked descriptor (closed by McapLog.close)."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        flags = os.O_WRONLY | os.O_CREAT | (0 if replace else os.O_EXCL)
+        fd = os.open(path, flags, 0o644)
+    except FileExistsError:
+        raise LogExists(exists_message(path)) from None
+    except OSError as exc:
+        raise UserError(f"log {path}: cannot create ({exc.strerror or exc})") from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        raise UserError(f"log {path}: another session is writing it") from None
+    if stat.S_ISREG(os.fstat(fd).st_mode):
+        os.ftruncate(fd, 0)     # replacing: only once it is ours
+    return fd
+
+
 class McapLog:
     """The session's log file, written by a child process (see the module docstring).
     `put(topic, t_ns, message)` from any thread; `flush()` at the end of each trial
@@ -185,7 +223,7 @@ class McapLog:
     later, so the encoding overlaps the next offline sweep; `close()`."""
 
     def __init__(self, path: str | Path, config_toml: str = "", session: dict | None = None,
-                 model_description: bytes | None = None):
+                 model_description: bytes | None = None, replace: bool = False):
         self.path = Path(path)
         self.error: BaseException | None = None
         self.encode_s: list[float] = []   # per trial: encoding and writing its messages [s]
@@ -195,22 +233,22 @@ class McapLog:
         if not callable(getattr(Writer, "flush", None)):
             raise UserError("harness needs mcap >= 1.6 (Writer.flush); "
                             ".venv/bin/pip install 'mcap>=1.6,<2'")
-        try:   # created here, so a bad path is refused before any process starts
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            open(self.path, "wb").close()
-        except OSError as exc:
-            raise UserError(f"log {self.path}: cannot create ({exc.strerror or exc})") from None
+        self._claim = _claim(self.path, replace)   # held until close: one session per file
         # a child process by subprocess (not multiprocessing: a Dask worker is a daemonic
         # process, which multiprocessing forbids children), in its own session so the
         # terminal's Ctrl-C reaches only the session, which then closes the log
-        self._proc = subprocess.Popen(
-            [sys.executable, "-c", _BOOT], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-            start_new_session=True)
-        self._out, self._in = self._proc.stdin, self._proc.stdout
-        self._send(("start", list(sys.path), str(self.path), config_toml, session or {},
-                    model_description))
-        self._answer()            # the metadata and attachments are on disk (or the error)
-        self._raise()
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-c", _BOOT], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                start_new_session=True)
+            self._out, self._in = self._proc.stdin, self._proc.stdout
+            self._send(("start", list(sys.path), str(self.path), config_toml, session or {},
+                        model_description))
+            self._answer()            # the metadata and attachments are on disk (or the error)
+            self._raise()
+        except BaseException:
+            self._release(unlink=self._empty())   # a writer that never wrote leaves no file
+            raise
 
     # -- producers (any thread) ---------------------------------------------------
     def _send(self, item) -> None:
@@ -278,7 +316,28 @@ class McapLog:
         except subprocess.TimeoutExpired:
             self._proc.kill()
             self._proc.wait()
+        self._release(unlink=self._empty())
         self._raise()
+
+    def _empty(self) -> bool:
+        """Nothing was written (the writer died before the header): not a log to keep. Only
+        a regular file counts (never unlink /dev/full)."""
+        try:
+            st = self.path.stat()
+        except OSError:
+            return False
+        return stat.S_ISREG(st.st_mode) and st.st_size == 0
+
+    def _release(self, unlink: bool = False) -> None:
+        fd, self._claim = self._claim, None
+        if fd is None:
+            return
+        if unlink:
+            try:
+                self.path.unlink()
+            except OSError:
+                pass
+        os.close(fd)      # the lock goes with it
 
     def flush_wait_quietly(self) -> None:
         try:

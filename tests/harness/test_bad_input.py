@@ -413,3 +413,126 @@ def test_a12_canopen_log_lines_do_not_leak_beside_the_error(tmp_path, virtual_bu
     r = subprocess.run([sys.executable, str(script), "-v", *args, "--overwrite"], cwd=ROOT,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "canopen.sdo.client" in r.stderr   # what -v shows, and the default hides
+
+
+# ---- one session per log file (issue: two `hil run --name same` both exited 0)
+
+def test_a_log_being_written_is_never_replaced(tmp_path):
+    from harness.log.writer import McapLog
+    held = McapLog(tmp_path / "same.mcap", "", {"method": "hiloc"})    # a session writing it
+    try:
+        for extra in ((), ("--overwrite",)):
+            r = hil("run", "--out", tmp_path, "--name", "same", "--trials", "1", "--set", "task.T=0.05", *extra)
+            one_line_error(r, f"log {tmp_path / 'same.mcap'}",
+                           "another session is writing it" if extra else "exists")
+    finally:
+        held.close()
+    from harness.log.analyze import open_log
+    assert open_log(tmp_path / "same.mcap").metadata["session"]["method"] == "hiloc"   # untouched
+
+
+def test_two_sessions_started_together_one_file_one_session(tmp_path):
+    cmd = HIL + ["run", "--out", str(tmp_path), "--name", "same", "--trials", "1", "--set", "task.T=0.05"]
+    procs = [subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    results = [(p.wait(timeout=300), p.stderr.read()) for p in procs]
+    assert sorted(rc for rc, _ in results) == [0, 2], results
+    err = next(e for rc, e in results if rc == 2).strip()
+    assert "\n" not in err and err.startswith("hil: error: log ") and "exists" in err, err
+    from harness.log.analyze import open_log
+    log = open_log(tmp_path / "same.mcap")
+    assert not log.truncated and len(log.topic("/trial/summary")) == 1
+
+
+def test_a_writer_that_cannot_start_leaves_no_file(tmp_path, monkeypatch):
+    from harness.log import writer
+    monkeypatch.setattr(writer, "_BOOT", "import sys; sys.exit(3)")      # dies before the header
+    with pytest.raises(UserError):
+        writer.McapLog(tmp_path / "x.mcap", "", {})
+    assert not (tmp_path / "x.mcap").exists()
+
+
+# ---- hil test: a scenario's name is a file name under --out, and no log is lost to it
+
+SCENARIO = '[scenario]\nname = {name!r}\n[task]\nT = 0.05\n[method]\nmax_trials = 1\n[[expect]]\nkind = "log_readable"\n'
+
+
+@pytest.mark.parametrize("name", ["../victim/precious", "/tmp/absolute", "a\x00b", ".hidden", "x/y"])
+def test_a_scenario_name_that_is_not_a_file_name_is_refused(tmp_path, name):
+    f = tmp_path / "s.toml"
+    f.write_text(SCENARIO.format(name=name))
+    r = hil("test", f, "--out", tmp_path / "out")
+    one_line_error(r, f"scenario {f}", "[scenario] name: expected a file name")
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+
+
+def test_hil_test_replaces_no_log_it_did_not_write_in_this_run(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "mine.mcap").write_bytes(b"precious")
+    a, b = tmp_path / "a.toml", tmp_path / "b.toml"
+    a.write_text(SCENARIO.format(name="mine"))
+    b.write_text(SCENARIO.format(name="mine"))
+    one_line_error(hil("test", a, b, "--out", out, "--overwrite"), "scenario name 'mine' used by")
+    one_line_error(hil("test", a, "--out", out), "mine.mcap exists from an earlier run", "--overwrite")
+    assert (out / "mine.mcap").read_bytes() == b"precious"
+    r = hil("test", a, "--out", out, "--overwrite", timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert (out / "mine.mcap").read_bytes()[:8] != b"precious"
+
+
+def test_an_output_name_that_is_not_a_file_name_is_refused(tmp_path):
+    for name in ("../up", "a\x00b"):
+        r = hil("run", "--out", tmp_path, "--name", name) if "\x00" not in name else \
+            hil("run", "--out", tmp_path, "--set", "output.name='a\\u0000b'")
+        one_line_error(r, "output.name: expected a file name")
+
+
+def test_json_outputs_are_strict_json(tmp_path):
+    import numpy as np
+    from harness.outputs import write_json
+    write_json(str(tmp_path / "x.json"), {"cost_true": float("nan"), "v": [np.float64("inf"), 1.5],
+                                          "n": np.int64(3)})
+    def refuse(c):
+        raise AssertionError(f"not JSON: {c}")
+    assert json.loads((tmp_path / "x.json").read_text(), parse_constant=refuse) == \
+        {"cost_true": None, "v": [None, 1.5], "n": 3}
+
+
+def test_a_toml_nested_too_deep_is_one_line(tmp_path):
+    f = tmp_path / "deep.toml"
+    f.write_text("a = " + "[" * 5000 + "]" * 5000 + "\n")
+    one_line_error(hil("config", "show", f), f"config file {f}: not valid TOML")
+
+
+def test_an_empty_log_left_by_a_dead_session_is_named_as_such(tmp_path):
+    (tmp_path / "dead.mcap").write_bytes(b"")
+    one_line_error(hil("run", "--out", tmp_path, "--name", "dead"), "exists (an empty file", "--overwrite")
+
+
+@pytest.mark.parametrize("sig, rc", [(2, 130), (15, 143)])
+def test_hil_test_stops_when_told_and_reports_what_it_finished(tmp_path, sig, rc):
+    import signal as sg
+    long = '[scenario]\nname = {name!r}\n[task]\nT = 4.0\n[method]\nmax_trials = 30\n' \
+           '[[expect]]\nkind = "log_readable"\n'
+    a, b = tmp_path / "a.toml", tmp_path / "b.toml"
+    a.write_text(long.format(name="first"))
+    b.write_text(long.format(name="second"))
+    out = tmp_path / "out"
+    p = subprocess.Popen(HIL + ["test", str(a), str(b), "--out", str(out), "--junit", str(tmp_path / "j.xml"),
+                                "--json", str(tmp_path / "r.json"), "-v"], cwd=ROOT, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    for line in p.stdout:         # the first scenario's first trial is on disk: it is running
+        if line.startswith("trial   0"):
+            break
+    p.send_signal(sg.Signals(sig))
+    p.stdout.read()
+    assert p.wait(timeout=120) == rc, p.stderr.read()
+    r = json.loads((tmp_path / "r.json").read_text())
+    names = [s["name"] for s in r["scenarios"]] if "scenarios" in r else None
+    assert names == ["first"], r
+    junit = (tmp_path / "j.xml").read_text()
+    assert "first" in junit and "second" not in junit and "interrupted" in junit
+    from harness.log.analyze import open_log
+    assert not open_log(out / "first.mcap").truncated
+    assert not (out / "second.mcap").exists()

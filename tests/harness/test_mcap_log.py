@@ -59,8 +59,9 @@ def fake_summary(k: int, N: int = 20) -> dict:
             "frames_rx": {"tpdo": 3 * N + 3, "total": 6 * N + 6}, "done": False, "reason": ""}
 
 
-def new_log(path) -> McapLog:
-    return McapLog(path, CONFIG, {"method": "hiloc", "bus": "virtual"}, b"<fmiModelDescription/>")
+def new_log(path, replace: bool = False) -> McapLog:
+    return McapLog(path, CONFIG, {"method": "hiloc", "bus": "virtual"}, b"<fmiModelDescription/>",
+                   replace=replace)
 
 
 def log_trial(log: McapLog, k: int, N: int = 20, seed: int = 0) -> None:
@@ -138,7 +139,7 @@ def test_an_unwritable_file_is_a_user_error_at_once():
     if not os.path.exists("/dev/full"):
         pytest.skip("no /dev/full")
     with pytest.raises(UserError, match=r"^log /dev/full: cannot write \(No space left on device\)$"):
-        new_log("/dev/full")
+        new_log("/dev/full", replace=True)     # a full disk (the file may be replaced)
 
 
 # ---- child processes: kill -9 and a file-size limit ---------------------------------------
