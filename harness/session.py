@@ -23,6 +23,7 @@ import json
 import signal
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -61,11 +62,7 @@ class SessionAborted(RuntimeError):
 def read_session(path: str | Path):
     """(config, log) of a session log."""
     log = open_log(path)
-    cfg_toml = log.metadata.get("config", {}).get("toml")
-    if not cfg_toml:
-        raise UserError(f"{path}: not a hil-oc session log (no config metadata)")
-    import tomllib
-    return from_dict(tomllib.loads(cfg_toml)), log
+    return from_dict(tomllib.loads(log.config_toml())), log
 
 
 @dataclass

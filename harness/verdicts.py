@@ -97,8 +97,8 @@ class LogView:
         import tomllib
 
         self.log = log
-        toml = log.metadata.get("config", {}).get("toml")
-        self.config = from_dict(tomllib.loads(toml)) if toml else None
+        has = log.metadata.get("config") or "config.toml" in log.attachments
+        self.config = from_dict(tomllib.loads(log.config_toml())) if has else None
         self.dt = self.config.task.dt if self.config else 1e-3
         self.u_max = self.config.task.u_max if self.config else codec.TORQUE_LIMIT_PERMILLE * codec.TORQUE_UNIT
         self.frames = sorted(log.topic("/can/frame"), key=lambda tm: tm[0])

@@ -49,6 +49,28 @@ class Log:
     truncated: bool = False                          # the file does not end with a whole MCAP footer
     recovered: str = ""                              # what was read, and where and why it stopped
     schemas: dict = field(default_factory=dict)      # topic -> schema data (protobuf: FileDescriptorSet)
+    damaged_attachments: list = field(default_factory=list)   # names whose CRC does not match
+
+    def config_toml(self) -> str:
+        """The session's configuration (TOML) as stored, checked: the CRC-protected config.toml
+        attachment, which the metadata copy (no CRC) must equal; a one-line UserError if the
+        log has none or its copies disagree (a damaged log is never trusted silently)."""
+        meta = self.metadata.get("config", {}).get("toml")
+        att = self.attachments.get("config.toml")
+        if "config.toml" in self.damaged_attachments:
+            raise UserError(f"{self.path}: its config.toml attachment fails its CRC: the log is damaged")
+        if att is None:
+            if not meta:
+                raise UserError(f"{self.path}: not a hil-oc session log (no configuration)")
+            return meta            # a log cut before its attachments: the metadata alone
+        try:
+            text = att.decode()
+        except UnicodeDecodeError:
+            raise UserError(f"{self.path}: its config.toml attachment is not text: the log is damaged") from None
+        if meta is not None and meta != text:
+            raise UserError(f"{self.path}: its config metadata and its config.toml attachment differ: "
+                            "the log is damaged")
+        return text
 
     def topic(self, name: str) -> list:
         """(log_time, dict) of every message on `name`; the frames (/can/frames, or the
@@ -240,8 +262,12 @@ def _top_records(fh, size: int):
         body = fh.read(length)
         if len(body) < length:
             raise EndOfFile()
-        yield next(StreamReader(io.BytesIO(head + body), skip_magic=True, emit_chunks=True,
-                                record_size_limit=max(length + 9, 1)).records)
+        rec = next(StreamReader(io.BytesIO(head + body), skip_magic=True, emit_chunks=True,
+                               record_size_limit=max(length + 9, 1)).records)
+        if op == Opcode.ATTACHMENT:   # mcap's reader skips its CRC (0: none written)
+            crc = int.from_bytes(body[-4:], "little")
+            rec.crc_ok = crc == 0 or zlib.crc32(body[:-4]) == crc
+        yield rec
         if op == Opcode.FOOTER:
             if fh.read(8) != b"\x89MCAP0\r\n":
                 raise EndOfFile()
@@ -304,6 +330,8 @@ def _stream(p: Path, log: Log, topics: set | None = None):
                     log.metadata[rec.name] = dict(rec.metadata)
                 elif isinstance(rec, Attachment):
                     log.attachments[rec.name] = rec.data
+                    if not getattr(rec, "crc_ok", True):
+                        log.damaged_attachments.append(rec.name)
                 elif isinstance(rec, DataEnd):
                     data_end = True
                 elif isinstance(rec, Footer):
@@ -463,7 +491,7 @@ def print_summary(s: dict) -> None:
 
 def _arm_problem(log: Log):
     import tomllib
-    cfg = from_dict(tomllib.loads(log.metadata["config"]["toml"]))
+    cfg = from_dict(tomllib.loads(log.config_toml()))
     return cfg, cfg.make_problem()
 
 

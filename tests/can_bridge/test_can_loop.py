@@ -317,8 +317,9 @@ def test_nmt_reset_node_reboots_a_drive(wire):
     ctl.network.send_message(codec.NMT_ID, codec.encode_nmt(codec.NMT_RESET_NODE, 2))
     assert wait_for(lambda: 0 in boot)               # boot-up message
     d = plant.drives[1]
+    # the boot-up message may reach us before the plant's thread has finished its reset
+    assert wait_for(lambda: plant.nmt_state[2] == codec.NMT_PREOP)
     assert d.sm.state == State.SWITCH_ON_DISABLED and d.sm.mode == 0
-    assert plant.nmt_state[2] == codec.NMT_PREOP
     with pytest.raises(DriveError):
         ctl.run(zero_policy, 5, x0_hint=X0)        # no mode 10, not operational -> refused
     ctl.connect()                                   # brings it back

@@ -536,3 +536,20 @@ def test_hil_test_stops_when_told_and_reports_what_it_finished(tmp_path, sig, rc
     from harness.log.analyze import open_log
     assert not open_log(out / "first.mcap").truncated
     assert not (out / "second.mcap").exists()
+
+
+# ---- a session's log is checked before it is trusted (resume, replay)
+
+@pytest.mark.parametrize("copy, message", [(0, "its config metadata and its config.toml attachment differ"),
+                                           (1, "its config.toml attachment fails its CRC")])
+def test_a_log_whose_stored_config_was_changed_is_refused(tmp_path, copy, message):
+    r = hil("run", "--out", tmp_path, "--name", "s", "--trials", "2", "--set", "task.T=0.05", timeout=300)
+    assert r.returncode == 0, r.stderr
+    path = tmp_path / "s.mcap"
+    data = path.read_bytes()
+    at = [i for i in range(len(data)) if data.startswith(b"Q = [500", i)]
+    assert len(at) == 2            # the metadata copy, then the attachment
+    bad = bytearray(data)
+    bad[at[copy] + 5] = ord("1")   # Q 500 -> 100, one byte
+    path.write_bytes(bytes(bad))
+    one_line_error(hil("run", "--resume", path, "--trials", "3"), str(path), message, "damaged")
