@@ -178,7 +178,7 @@ def _draw(rng, kind: str, args: list):
 def point_id(cfg: Config) -> str:
     """A hash of what differs from the defaults (output aside): a field added to the project
     later, at its default, leaves every name, and so every result, as it was."""
-    d, default = cfg.as_dict(), Config().as_dict()
+    d, default = cfg.self_contained().as_dict(), Config().as_dict()   # a model file by its contents
     diff = {f"{sec}.{k}": v for sec, body in d.items() if sec != "output"
             for k, v in body.items() if default[sec].get(k) != v}
     return hashlib.sha256(json.dumps(diff, sort_keys=True, default=str).encode()).hexdigest()[:10]

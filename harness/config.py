@@ -32,6 +32,7 @@ from harness.outputs import name_problem
 from plants.errors import UserError
 from plants.fields import Settings, SettingError, number, redefault, table, text
 from plants.params import parse_overrides
+from plants.params_file import load_params_file
 
 
 class ConfigError(UserError):
@@ -108,6 +109,17 @@ class Config:
             lines += [f"{k} = {_toml_value(v)}" for k, v in f.as_dict().items()]
             lines.append("")
         return "\n".join(lines)
+
+    def self_contained(self) -> "Config":
+        """This configuration with what it reads from other files inside it: a learned model's
+        file ([model] params_file) as [model] params (its values, then the explicit ones: the
+        same model). What a log stores, so resume and replay never re-read a file that may have
+        changed since."""
+        m = self.model
+        if not m.params_file:
+            return self
+        learned = load_params_file(m.params_file)      # checked when m was built
+        return replace(self, model=replace(m, params={**learned, **m.params}, params_file=""))
 
     def with_overrides(self, **sections) -> "Config":
         """A copy with some fields changed (validated): with_overrides(wire={"bus": "..."})."""

@@ -18,6 +18,7 @@ logged and the file is closed, so it holds every completed trial.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from dataclasses import dataclass, field
 import json
 import signal
@@ -121,7 +122,15 @@ class Session:
         return path
 
     def run(self) -> SessionResult:
-        cfg = self.config
+        self._inputs = {}
+        if self.config.model.params_file:   # the log holds its values, and where they came from
+            f = Path(self.config.model.params_file)
+            try:
+                digest = hashlib.sha256(f.read_bytes()).hexdigest()
+            except OSError as exc:
+                raise UserError(f"config model.params_file {f}: {exc.strerror or exc}") from None
+            self._inputs = {"model.params_file": str(f), "model.params_file.sha256": digest}
+        cfg = self.config = self.config.self_contained()
         problem = cfg.make_problem()
         model = self._model = cfg.make_model()
         path = self.path or self._default_path()
@@ -164,7 +173,7 @@ class Session:
             rig = open_rig(spec, on_frame=frames)
             freeze_heap()     # the set-up's objects: never scanned again (see can_bridge.host)
             meta = {"method": cfg.method.name, "bus": cfg.wire.bus, "resumed_from": self.resumed_from or "",
-                    "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
+                    "started": time.strftime("%Y-%m-%dT%H:%M:%S"), **self._inputs}
             while True:
                 try:
                     log = McapLog(path, cfg.to_toml(), meta, md, replace=self.overwrite)

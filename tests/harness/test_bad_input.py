@@ -553,3 +553,27 @@ def test_a_log_whose_stored_config_was_changed_is_refused(tmp_path, copy, messag
     bad[at[copy] + 5] = ord("1")   # Q 500 -> 100, one byte
     path.write_bytes(bytes(bad))
     one_line_error(hil("run", "--resume", path, "--trials", "3"), str(path), message, "damaged")
+
+
+def test_a_session_log_holds_its_model_file_not_a_path(tmp_path):
+    import tomllib
+    from harness.campaign import point_id
+    from harness.config import from_dict
+    from harness.log.analyze import open_log
+    from plants.params_file import save_params_file
+    model = tmp_path / "model.json"
+    save_params_file(model, {"b1": 0.004})
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[task]\nT = 0.05\n[model]\nparams_file = "{model}"\nparams = {{b2 = 0.003}}\n')
+    a = point_id(from_dict(tomllib.loads(cfg.read_text())))
+    r = hil("run", "--config", cfg, "--out", tmp_path, "--name", "s", "--trials", "2", timeout=300)
+    assert r.returncode == 0, r.stderr
+    save_params_file(model, {"b1": 0.009})          # the file changes after the session
+    assert point_id(from_dict(tomllib.loads(cfg.read_text()))) != a   # a campaign sees new contents
+    r = hil("run", "--resume", tmp_path / "s.mcap", "--trials", "3", timeout=300)
+    assert r.returncode == 0, r.stderr
+    for name in ("s.mcap", "s.r1.mcap"):
+        log = open_log(tmp_path / name)
+        stored = tomllib.loads(log.config_toml())["model"]
+        assert stored.get("params_file", "") == "" and stored["params"] == {"b1": 0.004, "b2": 0.003}, name
+    assert open_log(tmp_path / "s.mcap").metadata["session"]["model.params_file"] == str(model)
