@@ -49,13 +49,27 @@ def ctl(vcan_plant, device_state):
     assert proc.poll() is None, "the plant process died"
 
 
-def rpdos_received(c, rx0, expected, timeout=2.0):
+def rpdos_received(c, rx0, expected, timeout=10.0):
     """The plant's RPDO count since rx0, once it reaches `expected` or the timeout passes:
     the plant may still be draining the last frames (the shutdown setpoints) when asked."""
     deadline = time.monotonic() + timeout
     while bench(c, 0x2008) - rx0 < expected and time.monotonic() < deadline:
         time.sleep(0.05)
     return bench(c, 0x2008) - rx0
+
+
+def rpdos_settled(c, quiet: float = 0.5, timeout: float = 30.0) -> int:
+    """The plant's RPDO count once it has stopped moving: a guest that paused may still be
+    handling the last run's shutdown setpoints from its receive buffer."""
+    last, since, deadline = bench(c, 0x2008), time.monotonic(), time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        time.sleep(0.1)
+        now = bench(c, 0x2008)
+        if now != last:
+            last, since = now, time.monotonic()
+        elif time.monotonic() - since >= quiet:
+            break
+    return last
 
 
 def bench(c, index, fmt="<I"):
@@ -68,7 +82,7 @@ def test_lockstep_two_processes_matches_the_virtual_bus(ctl, virtual_bus):
 
     n = 4000
     policy = PDStep(T, t_step=0.5)
-    rx0 = bench(ctl, 0x2008)
+    rx0 = rpdos_settled(ctl)
     rec = ctl.run(policy, n, x0_hint=X0)
     assert rec.ok, rec.abort_reason
     assert rec.frames_tx["sync"] == n + 1 and rec.frames_tx["rpdo"] == 3 * n + 3   # + the opening frames
@@ -98,7 +112,7 @@ def test_lockstep_two_processes_matches_the_virtual_bus(ctl, virtual_bus):
 
 def test_realtime_two_processes(ctl):
     n = 2000
-    rx0 = bench(ctl, 0x2008)
+    rx0 = rpdos_settled(ctl)
     rec = ctl.run(PDStep(T, t_step=0.5), n, x0_hint=X0, timing="realtime")
     assert not rec.aborted, rec.abort_reason
     assert rec.frames_tx["sync"] == n + 1 and bench(ctl, 0x2005) == n
