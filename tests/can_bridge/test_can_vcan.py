@@ -14,6 +14,7 @@ import pytest
 from can_bridge.wire import codec
 from controller.pd import PDStep, settled
 from plants.params import X0
+from support import when_still
 
 pytestmark = pytest.mark.vcan
 T = 1e-3
@@ -58,20 +59,6 @@ def rpdos_received(c, rx0, expected, timeout=10.0):
     return bench(c, 0x2008) - rx0
 
 
-def rpdos_settled(c, quiet: float = 0.5, timeout: float = 30.0) -> int:
-    """The plant's RPDO count once it has stopped moving: a guest that paused may still be
-    handling the last run's shutdown setpoints from its receive buffer."""
-    last, since, deadline = bench(c, 0x2008), time.monotonic(), time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        time.sleep(0.1)
-        now = bench(c, 0x2008)
-        if now != last:
-            last, since = now, time.monotonic()
-        elif time.monotonic() - since >= quiet:
-            break
-    return last
-
-
 def bench(c, index, fmt="<I"):
     return c.sdo_read(codec.BENCH_NODE, index, fmt=fmt)
 
@@ -82,7 +69,7 @@ def test_lockstep_two_processes_matches_the_virtual_bus(ctl, virtual_bus):
 
     n = 4000
     policy = PDStep(T, t_step=0.5)
-    rx0 = rpdos_settled(ctl)
+    rx0 = when_still(lambda: bench(ctl, 0x2008))   # the last run's shutdown frames drained
     rec = ctl.run(policy, n, x0_hint=X0)
     assert rec.ok, rec.abort_reason
     assert rec.frames_tx["sync"] == n + 1 and rec.frames_tx["rpdo"] == 3 * n + 3   # + the opening frames
@@ -112,7 +99,7 @@ def test_lockstep_two_processes_matches_the_virtual_bus(ctl, virtual_bus):
 
 def test_realtime_two_processes(ctl):
     n = 2000
-    rx0 = rpdos_settled(ctl)
+    rx0 = when_still(lambda: bench(ctl, 0x2008))   # the last run's shutdown frames drained
     rec = ctl.run(PDStep(T, t_step=0.5), n, x0_hint=X0, timing="realtime")
     assert not rec.aborted, rec.abort_reason
     assert rec.frames_tx["sync"] == n + 1 and bench(ctl, 0x2005) == n

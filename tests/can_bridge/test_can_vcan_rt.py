@@ -11,10 +11,11 @@ import time
 import numpy as np
 import pytest
 
+from can_bridge.rt_probe import Witness, sync_times
 from can_bridge.wire import codec, od
 from can_bridge.wire.record import MissReason
-from can_bridge.rt_probe import Witness, sync_times
 from plants.params import X0
+from support import when_still
 
 pytestmark = pytest.mark.vcan
 T = 1e-3
@@ -64,7 +65,7 @@ def bench(c, index, fmt="<I"):
 def test_the_kernel_sends_exactly_the_runs_syncs_and_the_loop_uses_their_wire_times(ctl):
     n = 2000
     wit = Witness("vcan0", (codec.SYNC_ID,) + codec.DRIVE_RPDO_IDS)
-    rx0 = bench(ctl, od.BENCH_SETPOINTS_RECEIVED)
+    rx0 = when_still(lambda: bench(ctl, od.BENCH_SETPOINTS_RECEIVED))   # the last run's frames drained
     rec = ctl.run(zero, n, x0_hint=X0)
     time.sleep(0.1)                 # long enough for a SYNC too many to show
     frames = wit.take()
