@@ -16,8 +16,8 @@ from harness.bench.session import register as register_session_bench
 from harness.campaign import add_engine_options, register as register_campaign
 from harness.config import load, load_config, parse_sets
 from harness.homing import home, start_check
-from harness.log.analyze import (SUMMARY_COLUMNS, compare, export, open_log, plot_session, print_summary,
-                                  summarize)
+from harness.log.analyze import (SUMMARY_COLUMNS, compare, damage_line, export, open_log, plot_session,
+                                  print_summary, summarize)
 from harness.outputs import file_errors, report_stream, write_json
 from harness.replay import register as register_replay
 from harness.session import Session
@@ -208,6 +208,9 @@ def _analyze(args):
         if args.plot:
             for p in plot_session(log, args.plot):
                 print(f"wrote {p}")
+    if s["damaged"]:        # what was read is reported; the damage is an error
+        print(damage_line(s), file=sys.stderr)
+        return 1
     return 0
 
 

@@ -101,10 +101,17 @@ class Session:
         if max_trials is not None:
             config = config.with_overrides(method={"max_trials": max_trials})
         complete = []
-        for t in log.trials():   # the completed prefix; anything after a cut is redone
+        trials = log.trials()
+        for t in trials:   # the completed prefix; anything after a cut is redone
             if not t["complete"]:
                 break
             complete.append(t)
+        bad = [t["trial"] for t in trials if t["damaged"]]
+        if bad:   # each trial's policy comes from the ones before it: no replay past a hole
+            later = sum(t["complete"] for t in trials[len(complete):])
+            out(f"{log_path}: trial {bad[0]} is damaged: resuming after "
+                + (f"trial {complete[-1]['trial']}" if complete else "no trial")
+                + (f"; the {later} intact trial(s) after it are not replayed" if later else ""))
         stem = log_path.stem.split(".r")[0]
         k = 1
         while (log_path.with_name(f"{stem}.r{k}.mcap")).exists():

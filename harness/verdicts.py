@@ -341,8 +341,8 @@ def _recovers(v: LogView, e: Expectation) -> Verdict:
 def _log_readable(v: LogView, e: Expectation) -> Verdict:
     log = v.log
     problems = []
-    if log.truncated:
-        problems.append(f"the file is cut ({log.recovered})")
+    if log.truncated or log.damaged:
+        problems.append(f"the file is {'damaged' if log.damaged else 'cut'} ({log.recovered})")
     if v.config is None:
         problems.append("no session configuration in the log")
     for t in v.trials:

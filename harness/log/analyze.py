@@ -1,11 +1,14 @@
 """Reading session logs: summaries, plots in the style of the paper's Fig. 3, comparisons,
 and export of the CAN traffic through python-can's writers.
 
-A log is read record by record in file order (mcap's StreamReader), never through its
+A log is read record by record in file order (mcap's StreamReader), not through its
 summary section, so a file cut at any byte (kill -9, power loss, full disk) gives every
 record before the cut: the metadata and attachments at its start, and every chunk that
 was wholly written (each trial ends with one, see harness/log/writer.py). Reading stops at
-the first incomplete or corrupt record; `Log.truncated` and `Log.recovered` say so.
+the cut (`Log.truncated`). A damaged record (a chunk's CRC, a header that does not read)
+is skipped and reading goes on after it, as SQLite keeps every page but the bad one:
+`Log.damaged` lists what was skipped, the trials it touched are `damaged`, and
+`Log.recovered` says all of it in a line.
 """
 from __future__ import annotations
 
@@ -50,6 +53,7 @@ class Log:
     recovered: str = ""                              # what was read, and where and why it stopped
     schemas: dict = field(default_factory=dict)      # topic -> schema data (protobuf: FileDescriptorSet)
     damaged_attachments: list = field(default_factory=list)   # names whose CRC does not match
+    damaged: list = field(default_factory=list)      # records skipped: offset, bytes, why (see _stream)
 
     def config_toml(self) -> str:
         """The session's configuration (TOML) as stored, checked: the CRC-protected config.toml
@@ -111,8 +115,20 @@ class Log:
         """
         summaries = {m["trial"]: (t, m) for t, m in self.topic("/trial/summary")}
         out = []
-        for k in sorted(set(self.steps) | set(summaries)):
-            st = self.steps.get(k, np.zeros(0, [("j", "<u4"), ("final", "u1")]))
+        known = set(self.steps) | set(summaries)
+        if self.damaged and known:     # a trial wholly inside a damaged chunk: listed, damaged
+            first = min(known) if self.metadata.get("session", {}).get("resumed_from") else 0
+            known |= set(range(first, max(known)))
+            last = self.steps.get(max(known))
+            end = int(last["_log_time"].max()) if last is not None and len(last) and "_log_time" in last.dtype.names else 0
+            if any(d["after_log_time"] >= end for d in self.damaged):
+                known.add(max(known) + 1)      # damaged data after the last trial read: the next one
+        windows = [(d["after_log_time"], math.inf if d["before_log_time"] is None else d["before_log_time"])
+                   for d in self.damaged]
+        like = next(iter(self.steps.values()), None)   # a trial with no steps: none of that layout
+        empty = np.zeros(0, like.dtype if like is not None else [("j", "<u4"), ("final", "u1")])
+        for k in sorted(known):
+            st = self.steps.get(k, empty)
             t_sum, summ = summaries.get(k, (None, None))
             N = int(st["j"][-1]) if len(st) else 0
             complete = (summ is not None and not summ.get("aborted") and summ.get("cost") is not None
@@ -122,8 +138,17 @@ class Log:
             if complete and "x" in st.dtype.names and "u_sent" in st.dtype.names:
                 X = np.array(st["x"], float)
                 U = np.array(st["u_sent"][:N], float)
+            timed = len(st) and "_log_time" in st.dtype.names
+            times = ([int(st["_log_time"].min()), int(st["_log_time"].max())] if timed else []) \
+                + ([t_sum] if t_sum is not None else [])
+            starts = bool(timed) and int(st["j"][0]) == 0   # its first step was read
+            # touched by a damaged record: rows on both sides of it, or none at all
+            damaged = (not complete and not (summ or {}).get("aborted")
+                       and (not times and bool(windows)
+                            or any(lo <= max(times) and (min(times) < hi or min(times) == hi and not starts)
+                                   for lo, hi in windows)))
             out.append({"trial": k, "summary": summ, "summary_t": t_sum, "complete": complete,
-                        "X": X, "U": U, "steps": st})
+                        "damaged": damaged, "X": X, "U": U, "steps": st})
         return out
 
 
@@ -243,41 +268,106 @@ _INDEXES = {int(o) for o in (Opcode.MESSAGE_INDEX, Opcode.CHUNK_INDEX, Opcode.AT
 
 def _top_records(fh, size: int):
     """The file's top-level records after the magic, parsed by mcap's reader one at a time,
-    except the index records, which are skipped unread (a 30-trial log has ~300000 message
-    index entries); a chunk comes whole (Chunk: decoded by the caller). Raises EndOfFile at
-    a cut; stops after the footer and the closing magic."""
+    as (start offset, record); the index records are skipped unread (a 30-trial log has
+    ~300000 message index entries) and come as None; a chunk comes whole (Chunk: decoded by
+    the caller). Raises EndOfFile at a cut or at a record header that does not read (the
+    caller may `send` a resynchronised offset to go on from); stops after the footer and
+    the closing magic."""
     from mcap.stream_reader import StreamReader
 
     while True:
-        head = fh.read(9)
-        if len(head) < 9:
-            raise EndOfFile()
-        op, length = _RECORD_HEAD.unpack(head)
-        if fh.tell() + length > size:
-            raise EndOfFile()       # a record longer than the rest of the file: cut inside it
-        if op in _INDEXES:
-            fh.seek(length, 1)
-            yield None          # read past: the caller's position moves on
+        start = fh.tell()
+        try:
+            head = fh.read(9)
+            if len(head) < 9:
+                raise EndOfFile()
+            op, length = _RECORD_HEAD.unpack(head)
+            if fh.tell() + length > size:
+                raise EndOfFile()       # a record longer than the rest of the file: cut inside it
+            if op in _INDEXES:
+                fh.seek(length, 1)
+                rec = None          # read past: the caller's position moves on
+            else:
+                body = fh.read(length)
+                if len(body) < length:
+                    raise EndOfFile()
+                rec = next(StreamReader(io.BytesIO(head + body), skip_magic=True, emit_chunks=True,
+                                        record_size_limit=max(length + 9, 1)).records)
+                if op == Opcode.ATTACHMENT:   # mcap's reader skips its CRC (0: none written)
+                    crc = int.from_bytes(body[-4:], "little")
+                    rec.crc_ok = crc == 0 or zlib.crc32(body[:-4]) == crc
+        except Exception as exc:  # noqa: BLE001 - a header that does not read: the caller decides
+            resume_at = yield ("bad", start, exc)
+            if resume_at is None:
+                return
+            fh.seek(resume_at)
             continue
-        body = fh.read(length)
-        if len(body) < length:
-            raise EndOfFile()
-        rec = next(StreamReader(io.BytesIO(head + body), skip_magic=True, emit_chunks=True,
-                               record_size_limit=max(length + 9, 1)).records)
-        if op == Opcode.ATTACHMENT:   # mcap's reader skips its CRC (0: none written)
-            crc = int.from_bytes(body[-4:], "little")
-            rec.crc_ok = crc == 0 or zlib.crc32(body[:-4]) == crc
-        yield rec
+        yield ("ok", start, rec)
         if op == Opcode.FOOTER:
             if fh.read(8) != b"\x89MCAP0\r\n":
                 raise EndOfFile()
             return
 
 
+_CHUNK_FIXED = struct.Struct("<QQQII")   # start time, end time, uncompressed size, CRC, compression length
+_DATA_END = bytes([Opcode.DATA_END]) + (4).to_bytes(8, "little")
+
+
+def _next_record(path: Path, after: int, size: int) -> int | None:
+    """The offset of the next plausible chunk or data-end record after `after`: how reading
+    goes on past a record whose header is damaged (the MCAP spec's records are self-
+    delimiting, so one bad length loses the rest of the file unless resynchronised). A
+    chunk's fixed fields must agree with its length; its CRC is checked when it is read."""
+    import mmap
+
+    with open(path, "rb") as fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as m:
+        pos = after
+        while True:
+            i = m.find(b"\x06", pos)
+            j = m.find(_DATA_END, pos)
+            if i < 0 and j < 0:
+                return None
+            if j >= 0 and (i < 0 or j < i):
+                return j
+            pos = i + 1
+            if i + 9 + 32 > size:
+                continue
+            length = int.from_bytes(m[i + 1:i + 9], "little")
+            if length < 36 or i + 9 + length > size:
+                continue
+            *_, clen = _CHUNK_FIXED.unpack_from(m, i + 9)
+            if clen > 8 or i + 41 + clen + 8 > size:
+                continue
+            comp = bytes(m[i + 41:i + 41 + clen])
+            records = int.from_bytes(m[i + 41 + clen:i + 49 + clen], "little")
+            if comp in (b"", b"zstd", b"lz4") and records == length - 40 - clen:
+                return i
+
+
+def _summary_topics(path: Path) -> tuple[dict, dict]:
+    """Channel id -> topic and schema id -> data from the summary section of a whole file
+    (mcap's public reader), for chunks whose channels were defined in a damaged chunk."""
+    from mcap.reader import make_reader
+    try:
+        with open(path, "rb") as fh:
+            summary = make_reader(fh).get_summary()
+    except Exception:  # noqa: BLE001 - no usable summary: nothing to add
+        return {}, {}
+    if summary is None:
+        return {}, {}
+    return ({c.id: (c.topic, c.schema_id) for c in summary.channels.values()},
+            {s.id: s.data for s in summary.schemas.values()})
+
+
 def _stream(p: Path, log: Log, topics: set | None = None):
     """Batches of (topic, log_time, data) in file order, one per chunk (or top-level
     record), each complete or not at all; metadata, attachments, schemas and how the
-    reading ended go to `log`. `topics`: only these (None: all)."""
+    reading ended go to `log`. `topics`: only these (None: all).
+
+    A whole record that is damaged (a chunk's CRC, content that does not decode) is
+    skipped and listed in `log.damaged`, and reading goes on after it; so is a record
+    whose header does not read, when a later chunk can be found (`_next_record`).
+    Reading stops at a cut: a record that runs past the end of the file."""
     from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
 
     size = p.stat().st_size
@@ -287,11 +377,30 @@ def _stream(p: Path, log: Log, topics: set | None = None):
     good = 0                              # end of the last complete record
     reason = ""
     data_end = footer = False
+    last_time = [0]                       # the latest log time read so far
+    fallback = []                         # channels of the summary section, read once if needed
+
+    def channel_topic(cid):
+        if cid in topics_of:
+            return topics_of[cid]
+        if not fallback:
+            fallback.append(_summary_topics(p))
+        chans, sch = fallback[0]
+        if cid in chans:
+            topic, sid = chans[cid]
+            topics_of[cid] = topic
+            log.schemas.setdefault(topic, sch.get(sid, b""))
+            return topic
+        names = log.metadata.get("channels", {})   # the writer's own table (top-level metadata)
+        if str(cid) in names:
+            topics_of[cid] = names[str(cid)]
+            return topics_of[cid]
+        return None
 
     def take(recs):
         """A batch of records (one chunk, or one top-level record): all or none."""
         nonlocal n_messages
-        new_topics = dict(topics_of)
+        new_topics = {}
         batch = []
         for r in recs:
             if isinstance(r, Schema):
@@ -300,30 +409,54 @@ def _stream(p: Path, log: Log, topics: set | None = None):
                 new_topics[r.id] = r.topic
                 log.schemas[r.topic] = schemas.get(r.schema_id, b"")
             elif isinstance(r, (ChunkMessage, Message)):
-                topic = new_topics.get(r.channel_id)
+                topic = new_topics.get(r.channel_id) or channel_topic(r.channel_id)
                 if topic is None:
                     raise _Corrupt(f"message on unknown channel {r.channel_id}")
                 if topics is None or topic in topics:
                     batch.append((topic, r.log_time, r.data))
-                n_messages += 1
         topics_of.update(new_topics)
+        n_messages += sum(isinstance(r, (ChunkMessage, Message)) for r in recs)
         return batch
 
+    def damage(start, end, why, skipped=None):
+        log.damaged.append({"offset": start, "bytes": end - start, "why": why, "log_times": skipped,
+                            "after_log_time": last_time[0], "before_log_time": None})
+
+    whole = False                         # the file ends with a footer and the closing magic
     with open(p, "rb") as fh:
         head = fh.read(8)
         if head[:5] != b"\x89MCAP":
             raise UserError(f"{p}: not an MCAP file")
         if head == b"\x89MCAP0\r\n":
             good = 8
+        if size >= 16:
+            fh.seek(size - 8)
+            whole = fh.read(8) == b"\x89MCAP0\r\n"
+            fh.seek(8)
+        exc = None
         try:
             if good != 8:
                 raise EndOfFile()
-            for rec in _top_records(fh, size):
+            records = _top_records(fh, size)
+            item = next(records)
+            while True:
+                state, start, rec = item
+                if state == "bad":
+                    exc = rec
+                    nxt = _next_record(p, start + 1, size)
+                    if nxt is None:
+                        break
+                    damage(start, nxt, f"a record header that does not read ({type(exc).__name__})")
+                    exc = None
+                    item = records.send(nxt)
+                    continue
                 batch = None
-                if rec is None:
-                    pass
-                elif isinstance(rec, Chunk):
-                    batch = take(_chunk_records(rec))
+                if isinstance(rec, Chunk):
+                    try:
+                        batch = take(_chunk_records(rec))
+                    except Exception as bad:  # noqa: BLE001 - CRC, zstd, a record: the chunk is bad
+                        why = str(bad) if isinstance(bad, _Corrupt) else f"{type(bad).__name__}: {bad}"
+                        damage(start, fh.tell(), why, (rec.message_start_time, rec.message_end_time))
                 elif isinstance(rec, (Schema, Channel, Message)):
                     batch = take([rec])
                 elif isinstance(rec, Metadata):
@@ -338,11 +471,17 @@ def _stream(p: Path, log: Log, topics: set | None = None):
                     footer = True
                 good = fh.tell()
                 if batch:
+                    for d in log.damaged:
+                        if d["before_log_time"] is None:
+                            d["before_log_time"] = min(t for _, t, _ in batch)
+                    last_time[0] = max(last_time[0], max(t for _, t, _ in batch))
                     yield batch
+                item = next(records)
+        except StopIteration:
             good = fh.tell()
-        except Exception as exc:  # noqa: BLE001 - any failure ends the readable prefix
-            if isinstance(exc, GeneratorExit):
-                raise
+        except Exception as e:  # noqa: BLE001 - any failure ends the readable prefix
+            exc = e
+        if exc is not None:
             fh.seek(good)
             rest = fh.read(9)
             length = int.from_bytes(rest[1:9], "little") if len(rest) == 9 else None
@@ -358,16 +497,20 @@ def _stream(p: Path, log: Log, topics: set | None = None):
                                                   else " (no summary section)")
             elif good < 8:
                 reason = "cut in the opening magic"
-            elif length is None or good + 9 + length > size:
+            elif (length is None or good + 9 + length > size) and not whole:
                 reason = f"cut inside {name} record at byte {good}"
             else:
                 why = str(exc) if isinstance(exc, _Corrupt) else f"{type(exc).__name__}: {exc}"
                 reason = f"unreadable: {name} record at byte {good} ({why})"
+                damage(good, size, why)
             if data_end and not footer and good != size:
                 reason += "; all data read"
             log.truncated = True
+    if log.damaged:
+        where = "; ".join(f"{d['bytes']} bytes at byte {d['offset']} ({d['why']})" for d in log.damaged)
+        reason = (reason + "; " if log.truncated else "") + f"damaged, skipped: {where}"
     log.recovered = (f"read {good} of {size} bytes ({n_messages} messages); "
-                     + (reason if log.truncated else "complete"))
+                     + (reason if (log.truncated or log.damaged) else "complete"))
 
 
 SUMMARY_COLUMNS = ("j", "final", "miss", "compute_us", "slack_us", "policy_us")
@@ -386,6 +529,7 @@ def open_log(path: str | Path, columns: tuple | None = None, truth: bool = True)
     steps: dict[int, list] = {}
     truth: dict[int, list] = {}
     by_id: dict[int, int] = {}
+    undecodable: list = []
     for batch in _stream(p, log):
         json_part = [(topic, t, d) for topic, t, d in batch if topic not in BINARY]
         try:
@@ -399,10 +543,12 @@ def open_log(path: str | Path, columns: tuple | None = None, truth: bool = True)
                         dest.setdefault(k, []).append(rows[rows["trial"] == k])
             datas = [d for topic, _, d in batch if topic == FRAMES_TOPIC]
             fr = decode_frames(datas, log.schemas.get(FRAMES_TOPIC), data=False) if datas else None
-        except (ValueError, _Corrupt) as exc:   # CRC-checked but not decodable: stop here
-            log.truncated = True
-            log.recovered = f"a chunk that does not decode ({exc}); the records before it"
-            break
+        except (ValueError, _Corrupt) as exc:   # CRC-checked but not decodable: skipped
+            times = [t for _, t, _ in batch]
+            undecodable.append({"offset": None, "bytes": 0, "why": f"a chunk that does not decode ({exc})",
+                                "log_times": (min(times), max(times)), "after_log_time": min(times),
+                                "before_log_time": max(times)})
+            continue
         for (topic, t, _), m in zip(json_part, decoded):
             log.messages.setdefault(topic, []).append((t, m))
         if fr is not None and len(fr):
@@ -413,6 +559,9 @@ def open_log(path: str | Path, columns: tuple | None = None, truth: bool = True)
             ids, n = np.unique(fr["id"], return_counts=True)
             for i, c in zip(ids.tolist(), n.tolist()):
                 by_id[i] = by_id.get(i, 0) + c
+    if undecodable:
+        log.damaged += undecodable
+        log.recovered += "; damaged, skipped: " + "; ".join(d["why"] for d in undecodable)
     for msgs in log.messages.values():
         msgs.sort(key=lambda tm: tm[0])   # stable: equal times keep file order
     for src, dest in ((steps, log.steps), (truth, log.truth)):
@@ -436,7 +585,8 @@ def summarize(log: Log) -> dict:
     for t in trials:
         s = t["summary"] or {}
         rows.append({k: s.get(k) for k in ("trial", "cost", "cost_true", "alpha", "accepted", "sweep_ms",
-                                           "steps", "misses", "aborted", "wall_s")} | {"trial": t["trial"]})
+                                           "steps", "misses", "aborted", "wall_s")}
+                    | {"trial": t["trial"], "damaged": t["damaged"]})
         st = t["steps"]
         st = st[~st["final"].astype(bool)]
         misses += int(np.count_nonzero(st["miss"]))
@@ -451,7 +601,11 @@ def summarize(log: Log) -> dict:
     first = rows[0]["cost"] if rows and rows[0].get("cost") is not None else float("nan")
     best = min(accepted) if accepted else float("nan")
     conv = next((r.get("reason") for _, r in log.topic("/trial/summary") if r.get("done")), "")
-    return {"file": str(log.path), "truncated": log.truncated, "recovered": log.recovered, "trials": rows,
+    damaged = [t["trial"] for t in trials if t["damaged"]]
+    return {"file": str(log.path), "truncated": log.truncated, "recovered": log.recovered,
+            "damaged": bool(log.damaged), "damaged_trials": damaged,
+            "damaged_records": [{k: d[k] for k in ("offset", "bytes", "why")} for d in log.damaged],
+            "trials": rows,
             "accepted": len(accepted), "first_cost": first, "best_cost": best,
             "reduction_pct": (1 - best / first) * 100 if first == first and best == best else float("nan"),
             "stopped": conv or "not finished", "events": events,
@@ -464,17 +618,30 @@ def summarize(log: Log) -> dict:
             "method": log.metadata.get("session", {}).get("method", "?")}
 
 
+def damage_line(s: dict) -> str:
+    """One line on a damaged log (summarize's dict), for the end of a report."""
+    trials = s["damaged_trials"]
+    what = (f"trial{'s' if len(trials) > 1 else ''} {', '.join(map(str, trials))} "
+            if trials else "records outside any trial ")
+    n_ok = sum(1 for r in s["trials"] if not r["damaged"])
+    return (f"{s['file']}: damaged: {what}unreadable ({len(s['damaged_records'])} record(s) skipped: "
+            + "; ".join(f"{d['bytes']} bytes at byte {d['offset']}, {d['why']}" for d in s["damaged_records"])
+            + f"); the {n_ok} other trials were read")
+
+
 def print_summary(s: dict) -> None:
+    state = "damaged" if s.get("damaged") else "cut short"
     print(f"{s['file']}: {s['method']}, {len(s['trials'])} trials ({s['accepted']} accepted)"
-          + (f"  [file was cut short: {s.get('recovered') or 'read up to its last complete chunk'}]"
-             if s["truncated"] else ""))
+          + (f"  [file {'is' if s.get('damaged') else 'was'} {state}: "
+             f"{s.get('recovered') or 'read up to its last complete chunk'}]"
+             if s["truncated"] or s.get("damaged") else ""))
     print(f"{'trial':>5} {'cost':>11} {'true cost':>11} {'alpha':>8} {'accepted':>8} {'sweep ms':>9} "
           f"{'steps':>6} {'misses':>6}")
     for r in s["trials"]:
         f = lambda v, fmt: "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
         print(f"{r['trial']:5d} {f(r.get('cost'), '11.5g')} {f(r.get('cost_true'), '11.5g')} "
               f"{f(r.get('alpha'), '8.4g')} {str(bool(r.get('accepted'))):>8} {f(r.get('sweep_ms'), '9.1f')} "
-              f"{f(r.get('steps'), '6d')} {f(r.get('misses'), '6d')}")
+              f"{f(r.get('steps'), '6d')} {f(r.get('misses'), '6d')}" + ("  DAMAGED" if r.get("damaged") else ""))
     print(f"cost: first {s['first_cost']:.5g}, best {s['best_cost']:.5g} "
           f"({s['reduction_pct']:.1f} % lower); stopped: {s['stopped']}")
     c = s["compute_us"]

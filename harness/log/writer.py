@@ -457,6 +457,9 @@ class _Writer:
             for topic, schema in SCHEMAS.items():
                 sid = self._w.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
                 self._channels[topic] = self._w.register_channel(topic, "json", sid)
+            # the channel table again, outside any chunk: a reader still knows the topics
+            # when the first chunk (which defines them) is damaged
+            self._w.add_metadata("channels", {str(cid): topic for topic, cid in self._channels.items()})
             self._sync()
             _fsync_dir(self.path.parent)   # the new file's directory entry, for power loss
         except BaseException as exc:  # noqa: BLE001 - reported to the session

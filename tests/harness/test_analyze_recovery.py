@@ -154,15 +154,69 @@ def test_every_byte_around_a_chunk_boundary(written, tmp_path):
         assert got == ([0, 1, 2] if c >= d2 else [0, 1]), (c, log.recovered)
 
 
-def test_a_corrupt_chunk_stops_the_reading_and_keeps_what_came_before(written, tmp_path):
+def damaged_copy(written, tmp_path, *flips, cut=None):
+    """The file with the byte at each offset of `flips` inverted, cut at `cut`."""
     data = bytearray(written["bytes"])
-    s, e = written["chunks"][3]           # trial 3's chunk: flip a byte of its compressed data
-    data[e - 10] ^= 0xFF
+    for o in flips:
+        data[o] ^= 0xFF
     p = tmp_path / "bad.mcap"
-    p.write_bytes(bytes(data))
-    log = open_log(p)
-    assert [t["trial"] for t in log.trials() if t["complete"]] == [0, 1, 2]
-    assert log.truncated and f"unreadable: a chunk record at byte {s}" in log.recovered, log.recovered
+    p.write_bytes(bytes(data[:cut]))
+    return open_log(p)
+
+
+def test_a_damaged_chunk_is_skipped_and_every_other_trial_recovered(written, tmp_path):
+    """One flipped byte in any trial's chunk (its compressed data: zstd or the CRC fails):
+    that trial is damaged, every other one complete, and the reading went on to the end."""
+    for k in range(6):
+        s, e = written["chunks"][k]
+        for off in (s + 60, (s + e) // 2, e - 10):
+            log = damaged_copy(written, tmp_path, off)
+            got = [t["trial"] for t in log.trials() if t["complete"]]
+            assert [t["trial"] for t in log.trials() if t["damaged"]] == [k], (k, off, log.recovered)
+            assert got == [i for i in range(6) if i != k], (k, off, log.recovered)
+            assert len(log.damaged) == 1 and log.damaged[0]["offset"] == s, log.damaged
+            assert f"damaged, skipped: {e - s} bytes at byte {s}" in log.recovered, log.recovered
+            assert not log.truncated        # the file is whole: damaged, not cut short
+            events = [m["kind"] for _, m in log.topic("/session/event")]
+            assert events == (["finish"] if k == 0 else ["start", "finish"])
+
+
+def test_a_damaged_record_header_is_resynchronised(written, tmp_path):
+    """A flipped byte in trial 3's chunk length: the record no longer delimits itself; the
+    reader finds trial 4's chunk (its fixed fields agree with its length) and goes on."""
+    s, _ = written["chunks"][3]
+    for off in (s + 1, s + 3, s + 8, s):    # the length's low, middle, high byte; the opcode
+        log = damaged_copy(written, tmp_path, off)
+        assert [t["trial"] for t in log.trials() if t["complete"]] == [0, 1, 2, 4, 5], (off, log.recovered)
+        assert [t["trial"] for t in log.trials() if t["damaged"]] == [3], log.recovered
+        # one or two records skipped (a shorter length leaves the rest of the chunk behind),
+        # from the chunk's start up to trial 4's chunk, nothing after it
+        assert log.damaged[0]["offset"] == s, log.damaged
+        assert all(s <= d["offset"] < written["chunks"][4][0] for d in log.damaged), log.damaged
+
+
+def test_channels_defined_in_a_damaged_first_chunk(written, tmp_path):
+    """The first chunk holds the schemas and channels: the later chunks still decode, from
+    the summary section of a whole file, or from the writer's channel table (metadata) in a
+    file cut before its summary."""
+    s, e = written["chunks"][0]
+    whole = damaged_copy(written, tmp_path, s + 100)
+    cut = damaged_copy(written, tmp_path, s + 100, cut=written["flushed"][5])
+    for log in (whole, cut):
+        assert [t["trial"] for t in log.trials() if t["complete"]] == [1, 2, 3, 4, 5], log.recovered
+        assert [t["trial"] for t in log.trials() if t["damaged"]] == [0]
+    assert cut.metadata["channels"]
+
+
+def test_damaged_and_cut(written, tmp_path):
+    """Trial 2 damaged, the file cut inside trial 5's chunk: 0, 1, 3, 4 complete, 2
+    damaged, 5 neither (cut, not damaged), and the line says both."""
+    s2, e2 = written["chunks"][2]
+    s5, e5 = written["chunks"][5]
+    log = damaged_copy(written, tmp_path, (s2 + e2) // 2, cut=(s5 + e5) // 2)
+    assert [t["trial"] for t in log.trials() if t["complete"]] == [0, 1, 3, 4]
+    assert [t["trial"] for t in log.trials() if t["damaged"]] == [2]
+    assert log.truncated and "cut inside a chunk record" in log.recovered and "damaged" in log.recovered
 
 
 def test_not_an_mcap_file(tmp_path):

@@ -100,3 +100,36 @@ def test_kill_9_of_hil_run_keeps_every_printed_trial(tmp_path):
     r = subprocess.run([sys.executable, "-m", "harness.cli", "analyze", str(tmp_path / "k9.mcap")],
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "trials" in r.stdout
+
+
+def test_a_damaged_trial_in_a_real_log(real_log, tmp_path):
+    """One flipped byte in trial 1's chunk of a real session log: `hil analyze` reports every
+    other trial, names trial 1 damaged and exits 1; resume goes on after trial 0 and says
+    why it does not replay the intact trials 2 and 3."""
+    import json
+    from mcap.reader import make_reader
+
+    path, _, _ = real_log
+    whole = open_log(path)
+    t1 = next(t for t, m in whole.topic("/trial/summary") if m["trial"] == 1)
+    with open(path, "rb") as fh:    # mcap's own index: the chunk that holds trial 1's summary
+        c = next(c for c in make_reader(fh).get_summary().chunk_indexes
+                 if c.message_start_time <= t1 <= c.message_end_time)
+    data = bytearray(path.read_bytes())
+    data[c.chunk_start_offset + c.chunk_length // 2] ^= 0x01
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    r = subprocess.run([sys.executable, "-m", "harness.cli", "analyze", str(bad), "--json", str(tmp_path / "s.json")],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1, r
+    assert "damaged: trial 1 unreadable" in r.stderr and "the 3 other trials were read" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+    assert "DAMAGED" in r.stdout and "cut short" not in r.stdout
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["damaged"] and s["damaged_trials"] == [1]
+    assert [t["trial"] for t in s["trials"] if t["cost"] is not None] == [0, 2, 3]
+    said = []
+    resumed = Session.resume(bad, out=said.append)
+    assert [t["trial"] for t in resumed.replay] == [0]
+    assert said == [f"{bad}: trial 1 is damaged: resuming after trial 0; "
+                    "the 2 intact trial(s) after it are not replayed"]
