@@ -107,14 +107,17 @@ def base_to_params(theta: np.ndarray, prior: ArmParams, v_c: float) -> tuple[Arm
     t = dict(zip(ARM_THETA, theta))
     for name in ARM_THETA[7:]:           # bounded at 0 by the fit, up to its round-off
         t[name] = max(t[name], 0.0)
-    c2x = (t["sx2"] - L[1] * (p.m_motor3 + mu[2])) / m[1]
-    c3x = (t["sx3"] - p.m_ee * L[2]) / m[2]
-    c2y, c3y = t["sy2"] / m[1], t["sy3"] / m[2]
+    # a link without mass of its own has no COM to move: its first moment stays the prior's
+    massless = [f"sx{j + 1}" for j in (1, 2) if not m[j] > 0]
+    c2x = (t["sx2"] - L[1] * (p.m_motor3 + mu[2])) / m[1] if m[1] > 0 else p.c2x
+    c3x = (t["sx3"] - p.m_ee * L[2]) / m[2] if m[2] > 0 else p.c3x
+    c2y = t["sy2"] / m[1] if m[1] > 0 else p.c2y
+    c3y = t["sy3"] / m[2] if m[2] > 0 else p.c3y
     cx = np.array([p.c1x, c2x, c3x])
     cy = np.array([p.c1y, c2y, c3y])
     D = np.array([t["D11"], t["D22"], t["D33"]])
     ieff = D - L ** 2 * beyond - m * (cx ** 2 + cy ** 2) - tip * L ** 2
-    clamped = [f"D{j + 1}{j + 1}" for j in range(3) if ieff[j] < 0]
+    clamped = [f"D{j + 1}{j + 1}" for j in range(3) if ieff[j] < 0] + massless
     ieff = np.maximum(ieff, 0.0)
     I_prior = np.array([p.I1, p.I2, p.I3])
     I = np.minimum(ieff, I_prior)
@@ -248,7 +251,7 @@ class ArmLearner:
             lower = self._lower()
             th, sse, A = self._solve(i, w, lower)
             params, clamped = base_to_params(th, self.prior, self.grid[i])
-            if clamped:   # D_jj below what the prior's masses allow: bound it and refit
+            if any(c.startswith("D") for c in clamped):   # D_jj below what the masses allow: refit
                 lo_D = theta_of(ArmModel(params))[:3]
                 lower[:3] = np.maximum(lower[:3], lo_D * (1 + 1e-9))
                 th, sse, A = self._solve(i, w, lower)
@@ -257,10 +260,15 @@ class ArmLearner:
             if best is None or score < best[0]:
                 best = (score, i, th, sse, A, params, clamped)
         _, i, th, sse, A, params, clamped = best
+        model = self._make(params)
+        why = model.problem_with_it()
+        if why:   # an estimate no sweep could use: the last usable model stays
+            self._report = {**self._make_report(None), "updated": False, "rejected": why}
+            return
         self.theta, self.v_c, self.params = th, self.grid[i], params
         self.cov = np.linalg.inv(A)     # the posterior covariance
         self.residual_rms = np.sqrt(sse / max(n, 1))
-        self.model = self._make(params)
+        self.model = model
         self._report = self._make_report(clamped)
 
     def _make_report(self, clamped) -> dict:

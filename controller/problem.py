@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import StrEnum
+import functools
 import math
 
 import numpy as np
@@ -346,6 +347,48 @@ class ArmDiscreteModel:
     def jacobians(self, X, U):
         _, A, B = self.model.step_jac(X[: len(U)], U, self.dt, self.substeps)
         return A, B
+
+    def problem_with_it(self) -> str | None:
+        """Why a sweep cannot use this model, or None: its mass matrix must be finite and
+        positive definite, well enough conditioned for a Cholesky factor, over every pose
+        (it depends on the relative angles only: a grid of them, the extremes included),
+        and one RK4 period from rest at x0 must not grow (friction or cables too stiff for
+        the step make the discrete model blow up, and the sweep with it)."""
+        rel = np.linspace(-math.pi, math.pi, 9)
+        q = np.stack(np.meshgrid(rel, rel, indexing="ij"), -1).reshape(-1, 2)
+        with np.errstate(all="ignore"):
+            M = self.model.mass_matrix(np.concatenate([np.zeros((len(q), 1)), q], axis=1))
+            if not np.all(np.isfinite(M)):
+                return "its mass matrix is not finite"
+            eig = np.linalg.eigvalsh(M)
+            if eig.min() <= 0 or not np.all(eig.max(axis=1) <= MAX_MASS_CONDITION * eig.min(axis=1)):
+                worst = float(np.max(eig.max(axis=1) / np.maximum(eig.min(axis=1), 1e-300)))
+                return (f"its mass matrix is not positive definite over the workspace (condition "
+                        f"{worst:.3g}, at most {MAX_MASS_CONDITION:g}): the masses and inertias disagree")
+            x, A, B = self.model.step_jac(np.array(X0, float), np.zeros(3), self.dt, self.substeps)
+            if not (np.all(np.isfinite(x)) and np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
+                return "one step from x0 is not finite"
+            growth = float(np.max(np.abs(np.linalg.eigvals(A))))
+        if growth > MAX_STEP_GROWTH:
+            return (f"one RK4 step of {self.dt / self.substeps * 1e3:g} ms grows by x{growth:.3g} from rest "
+                    f"(at most {MAX_STEP_GROWTH}): friction or cables too stiff for the step; "
+                    "raise model.substeps or check the parameters")
+        return None
+
+
+@functools.lru_cache(maxsize=256)
+def model_problem(params, dt: float, substeps: int) -> str | None:
+    """ArmDiscreteModel.problem_with_it of these parameters, once per model (~1.5 ms: a
+    campaign builds the same configurations many times)."""
+    return ArmDiscreteModel(ArmModel(params), dt, substeps).problem_with_it()
+
+
+# A usable model (ArmDiscreteModel.problem_with_it): the nominal arm's mass matrix has a
+# condition of about 230 over the workspace; 1e8 leaves a Cholesky factor 8 digits. A
+# physical arm does not grow from rest (the nominal step: 1.0); RK4 past its stability
+# limit grows by x40 at b = 5 N m s/rad, x9e5 at b = 50.
+MAX_MASS_CONDITION = 1e8
+MAX_STEP_GROWTH = 1.01
 
 
 # ---- the task and the model as settings (the harness's [task] and [model] sections) ------

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass
+import functools
 import hashlib
 import itertools
 import json
@@ -42,11 +43,16 @@ from can_bridge.wire.bus import parse_spec
 from harness import campaign_report
 from harness.config import SECTIONS, Config, load, parse_sets, read_toml
 from harness.methods import build_method, entry as method_entry
-from harness.outputs import Progress, file_errors, output_file
+from harness.outputs import Progress, duration, file_errors, output_file
 from harness.session import Session
 from plants.errors import UserError
 
 DISTRIBUTIONS = ("uniform", "normal", "choice")
+# Every point's configuration is built and checked before any runs (~0.5 ms a point on
+# these machines): 10^5 points take about a minute, and a campaign of 10^5 sessions is
+# days of work on one machine anyway
+MAX_POINTS = 100_000
+PROGRESS_FROM, PROGRESS_S = 2_000, 2.0
 DASHBOARD_PORT = 8787
 
 
@@ -175,18 +181,26 @@ def _draw(rng, kind: str, args: list):
     return args[int(rng.integers(len(args)))]
 
 
+@functools.cache
+def _defaults() -> dict:
+    return Config().as_dict()
+
+
 def point_id(cfg: Config) -> str:
     """A hash of what differs from the defaults (output aside): a field added to the project
     later, at its default, leaves every name, and so every result, as it was."""
-    d, default = cfg.self_contained().as_dict(), Config().as_dict()   # a model file by its contents
+    d, default = cfg.self_contained().as_dict(), _defaults()   # a model file by its contents
     diff = {f"{sec}.{k}": v for sec, body in d.items() if sec != "output"
             for k, v in body.items() if default[sec].get(k) != v}
     return hashlib.sha256(json.dumps(diff, sort_keys=True, default=str).encode()).hexdigest()[:10]
 
 
-def load_campaign(path: str | Path, root: str | Path | None = None, extra: dict | None = None) -> Campaign:
+def load_campaign(path: str | Path, root: str | Path | None = None, extra: dict | None = None,
+                  stream=None) -> Campaign:
     """The campaign in `path` (`extra`: --set's dotted keys over its [set]), every point's
-    configuration built; a one-line UserError naming the file, the table and the key otherwise."""
+    configuration built; a one-line UserError naming the file, the table and the key otherwise.
+    At most MAX_POINTS points; checking more than PROGRESS_FROM says how far it got on
+    `stream` (stderr) every PROGRESS_S."""
     import numpy as np
 
     p = Path(path)
@@ -251,6 +265,13 @@ def load_campaign(path: str | Path, root: str | Path | None = None, extra: dict 
         seed = _count(f"{_where(p, 'sample')} seed", seed, 0)
         if not dists:
             raise UserError(f"{_where(p, 'sample')}: samples = {samples} but no distribution to draw from")
+    total = math.prod(len(v) for v in grid.values()) * (samples or 1) * repeats
+    if total > MAX_POINTS:
+        shape = " x ".join([str(len(v)) for v in grid.values()] + [f"{samples} samples"] * bool(samples)
+                           + [f"{repeats} repeats"] * (repeats > 1))
+        raise UserError(f"campaign {p}: {total} points ({shape}); at most {MAX_POINTS} in one campaign: "
+                        "split it, or sample the space ([sample] samples = ...)")
+    if dists:
         rng = np.random.default_rng(seed)
         draws = [{k: _draw(rng, *d) for k, d in dists.items()} for _ in range(samples)]
         for i, d in enumerate(draws):
@@ -261,11 +282,19 @@ def load_campaign(path: str | Path, root: str | Path | None = None, extra: dict 
     root = root.resolve()   # workers started elsewhere write to the same place
     folder = root / name
     points, seen = [], {}
+    stream = stream or sys.stderr
+    t0 = last = time.monotonic()
+    if total > PROGRESS_FROM:
+        print(f"campaign {name}: checking {total} points ...", file=stream, flush=True)
     for si, d in enumerate(draws):
         for combo in itertools.product(*grid.values()):
+            if total > PROGRESS_FROM and time.monotonic() - last > PROGRESS_S:
+                last, k = time.monotonic(), len(points)
+                print(f"campaign {name}: checked {k}/{total} points, {duration(last - t0)} elapsed, "
+                      f"eta {duration((last - t0) / max(k, 1) * (total - k))}", file=stream, flush=True)
             axes = {**dict(zip(grid, combo)), **(d or {})}
             try:
-                cfg = apply(fixed, axes).with_overrides(output={"dir": str(root), "name": ""})
+                cfg = apply(fixed, {**axes, "output.dir": str(root), "output.name": ""})
                 rig = rig_resource(cfg.wire.bus)
             except UserError as exc:
                 raise UserError(f"campaign {p}: the point {axes}: {_strip(exc)}") from None
@@ -278,6 +307,9 @@ def load_campaign(path: str | Path, root: str | Path | None = None, extra: dict 
                 seen[stem] = axes
                 points.append(Point(stem, r, si if d is not None else None, axes, own_channel(cfg, stem),
                                     folder / f"{stem}.mcap", rig))
+    if total > PROGRESS_FROM:
+        print(f"campaign {name}: {total} points checked in {duration(time.monotonic() - t0)}",
+              file=stream, flush=True)
     return Campaign(p, name, folder, points, tuple(grid), tuple(grid) + tuple(dists))
 
 
@@ -337,6 +369,42 @@ def _local_cluster(n: int, rigs, dashboard: int | None):
                        scheduler={"cls": Scheduler, "options": {"host": "127.0.0.1", **http}})
 
 
+CONNECT_TIMEOUT_S = 10.0
+
+
+def _connect(scheduler: str, timeout: float):
+    """A Client of the scheduler at `scheduler`, or a one-line UserError within `timeout` s
+    (plus a second): Client's own timeout does not bound a peer that accepts and never
+    speaks (it hung past 90 s), and a peer that speaks something else made it allocate what
+    its first bytes said (MemoryError), so the connection is made in a thread of its own."""
+    import threading
+    from distributed import Client
+
+    result: list = []
+
+    def connect():
+        try:
+            if scheduler.endswith(".json") or Path(scheduler).is_file():
+                result.append(Client(scheduler_file=scheduler, timeout=f"{timeout}s"))
+            else:
+                result.append(Client(scheduler, timeout=f"{timeout}s"))
+        except BaseException as exc:  # noqa: BLE001 - whatever it was, the peer is not usable
+            result.append(exc)
+
+    t = threading.Thread(target=connect, name="dask-connect", daemon=True)
+    t.start()
+    t.join(timeout + 1.0)
+    if not result:
+        raise UserError(f"--scheduler {scheduler}: no Dask scheduler answered within {timeout:g} s")
+    out = result[0]
+    if isinstance(out, (OSError, TimeoutError)):
+        raise UserError(f"--scheduler {scheduler}: no Dask scheduler answered ({out})")
+    if isinstance(out, BaseException):
+        raise UserError(f"--scheduler {scheduler}: something answered, but not a Dask scheduler "
+                        f"({type(out).__name__})")
+    return out
+
+
 @contextlib.contextmanager
 def engine(workers: int | None = None, scheduler: str | None = None, rigs=(),
            dashboard: int | None = DASHBOARD_PORT, stream=None):
@@ -350,13 +418,7 @@ def engine(workers: int | None = None, scheduler: str | None = None, rigs=(),
     if scheduler:
         if scheduler.endswith(".json") and not Path(scheduler).is_file():
             raise UserError(f"--scheduler {scheduler}: scheduler file not found (dask scheduler --scheduler-file)")
-        try:
-            if scheduler.endswith(".json") or Path(scheduler).is_file():
-                client = Client(scheduler_file=scheduler, timeout="10s")
-            else:
-                client = Client(scheduler, timeout="10s")
-        except (OSError, ValueError, TimeoutError) as exc:
-            raise UserError(f"--scheduler {scheduler}: no Dask scheduler answered ({exc})") from None
+        client = _connect(scheduler, CONNECT_TIMEOUT_S)
         what = f"cluster {client.scheduler.address}"
     else:
         n = workers or os.cpu_count() or 1

@@ -26,7 +26,7 @@ from can_bridge.rig import RigSpec
 from can_bridge.wire.settings import PlantSettings, WireSettings
 from controller.hiloc import AlphaPolicy, HILOCSettings
 from controller.homing import HomingSettings
-from controller.problem import ArmTask, ModelSettings
+from controller.problem import ArmTask, ModelSettings, model_problem
 from harness import methods
 from harness.outputs import name_problem
 from plants.errors import UserError
@@ -123,12 +123,23 @@ class Config:
 
     def with_overrides(self, **sections) -> "Config":
         """A copy with some fields changed (validated): with_overrides(wire={"bus": "..."})."""
-        d = self.as_dict()
         for k, v in sections.items():
-            if k not in d:
-                raise ConfigError(f"config: unknown section [{k}]; expected one of " + ", ".join(d))
-        return from_dict({**d, **{k: {**d[k], **v} for k, v in sections.items()},
-                          "faults": list(self.faults)})   # parsed once: kept as FaultSpecs
+            if k not in SECTIONS:
+                raise ConfigError(f"config: unknown section [{k}]; expected one of " + ", ".join(SECTIONS))
+            if not isinstance(v, dict):
+                raise ConfigError(f"config [{k}]: expected a table, got {v!r}")
+        # only the changed sections are built again (a campaign makes 10^4 of these), then
+        # the rules across sections; the faults were parsed once and stay FaultSpecs
+        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name in SECTIONS}
+        for sec, v in sections.items():
+            known = SECTIONS[sec].field_names()
+            for key in v:
+                if key not in known:
+                    raise ConfigError(f"config {sec}.{key}: unknown field; expected one of "
+                                      + ", ".join(sorted(known)))
+            out[sec] = _section(sec, {**out[sec].as_dict(), **v})
+        _check_across(out)
+        return Config(**out, faults=self.faults)
 
     def with_faults(self, *specs) -> "Config":
         """A copy with more faults (tables or compact --fault texts), checked."""
@@ -163,6 +174,21 @@ def _toml_value(v) -> str:
     return repr(v)
 
 
+def _section(sec: str, body: dict):
+    try:
+        return SECTIONS[sec](**body)
+    except SettingError as exc:
+        raise ConfigError(f"config {sec}.{exc.name}: {exc.detail}") from None
+
+
+def _check_across(out: dict) -> None:
+    """The rules that need more than one section: a model the sweep can use at task.dt."""
+    why = model_problem(out["model"].arm_params(), out["task"].dt, out["model"].substeps)
+    if why:
+        src = out["model"].params_file or "model.params"
+        raise ConfigError(f"config model ({src}): the model cannot be used: {why}")
+
+
 def from_dict(d: dict) -> Config:
     if not isinstance(d, dict):
         raise ConfigError("config: expected a table at the top level")
@@ -179,11 +205,9 @@ def from_dict(d: dict) -> Config:
             if key not in known:
                 raise ConfigError(f"config {sec}.{key}: unknown field; expected one of "
                                   + ", ".join(sorted(known)))
-    for sec, cls in SECTIONS.items():
-        try:
-            out[sec] = cls(**d.get(sec, {}))
-        except SettingError as exc:
-            raise ConfigError(f"config {sec}.{exc.name}: {exc.detail}") from None
+    for sec in SECTIONS:
+        out[sec] = _section(sec, d.get(sec, {}))
+    _check_across(out)
     try:
         faults = parse_faults(d.get("faults"), "config faults")
     except UserError as exc:

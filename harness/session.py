@@ -55,7 +55,19 @@ class Terminated(KeyboardInterrupt):
 
 
 class SessionAborted(RuntimeError):
-    """A trial was aborted by the wire (fault, missing readings): the session stops."""
+    """A trial was aborted by the wire (fault, missing readings), or the method failed
+    numerically between trials: the session stops."""
+
+
+# What a method's offline work raises when its model or its data make the numbers fail
+# (a Cholesky of a matrix that is not positive definite, eigenvalues that do not converge,
+# a non-finite value a check refuses): an abort with the log complete, not a traceback.
+NUMERICAL = (ArithmeticError, np.linalg.LinAlgError, ValueError)
+
+
+def numerical_failure(what: str, exc: BaseException) -> str:
+    return (f"the {what} failed numerically ({type(exc).__name__}: {exc}); the model cannot be used "
+            "as it is (check [model] params / params_file)")
 
 
 # ---- reading a session's trials back -----------------------------------------------
@@ -258,11 +270,14 @@ class Session:
 
     def _one_trial(self, method: Method, rig, frames, problem, log) -> None:
         t = time.perf_counter()
-        policy = method.next_policy()
+        trial_index = len(method.outcomes)
+        try:
+            policy = method.next_policy()
+        except NUMERICAL as exc:   # between trials: the drives are disabled already
+            raise SessionAborted(f"before trial {trial_index}: {numerical_failure('sweep', exc)}") from None
         sweep_ms = (time.perf_counter() - t) * 1e3
         self._settle(log)            # the last trial on disk and reported before this one runs
         x_ref = method.reference if policy.updates is not None else None
-        trial_index = len(method.outcomes)
         self._started = True
         if rig.faults is not None:   # host faults (policy overruns) wrap the policy, not the controller
             policy = rig.faults.wrap_policy(policy, trial_index)
@@ -295,7 +310,11 @@ class Session:
                                  f"deadline (more than {limit:.2%}, [wire] max_missed_fraction); "
                                  "the trial cannot be used")
         data.X, data.U, data.filled = X, U, filled
-        outcome = method.finish_trial(X, U)
+        try:
+            outcome = method.finish_trial(X, U)
+        except NUMERICAL as exc:   # the trial's data is kept; no decision was made on it
+            self._log_trial(log, trial_index, data, policy, x_ref, None, sweep_ms, method, problem)
+            raise SessionAborted(f"trial {trial_index}: {numerical_failure('update after it', exc)}") from None
         self._log_trial(log, trial_index, data, policy, x_ref, outcome, sweep_ms, method, problem)
         if isinstance(method, LearningMethod) and len(method.model_reports) > trial_index:
             now = time.time_ns()

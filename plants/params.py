@@ -168,8 +168,13 @@ def check_arm_overrides(name: str, values: dict) -> dict[str, float]:
                                + ", ".join(PARAMETER_NAMES))
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise SettingError(f"{name}.{k}", f"expected a number, got {v!r}")
-        if not math.isfinite(v):
-            raise SettingError(f"{name}.{k}", f"expected a finite number, got {v!r}")
+        try:
+            finite = math.isfinite(v)
+        except OverflowError:       # an integer beyond any float (TOML has no size limit)
+            finite = False
+        if not finite:
+            shown = repr(v) if len(repr(v)) <= 40 else repr(v)[:37] + "..."
+            raise SettingError(f"{name}.{k}", f"expected a finite number, got {shown}")
         out[k] = float(v)
     return out
 

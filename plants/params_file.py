@@ -11,6 +11,7 @@ from plants.params import PARAMETER_NAMES
 
 FORMAT = "hil-oc model parameters"
 VERSION = 1
+MAX_BYTES = 1 << 20     # a learned model's file is ~3 kB
 
 
 def save_params_file(path: str | Path, overrides: dict, **info) -> None:
@@ -30,11 +31,20 @@ def load_params_file(path: str | Path) -> dict[str, float]:
     before the [model] params table (explicit overrides win)."""
     p = Path(path)
     try:
-        body = json.loads(p.read_text())
+        with open(p, "rb") as fh:     # read at most the cap: /dev/zero or a huge file is refused
+            raw = fh.read(MAX_BYTES + 1)
     except FileNotFoundError:
         raise ValueError(f"params file {p}: not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except OSError as exc:
+        raise ValueError(f"params file {p}: {exc.strerror or exc}") from None
+    if len(raw) > MAX_BYTES:
+        raise ValueError(f"params file {p}: larger than {MAX_BYTES // 1024} KiB; expected a small JSON file")
+    try:
+        body = json.loads(raw.decode())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"params file {p}: not a JSON file ({exc})") from None
+    except (RecursionError, ValueError) as exc:   # nested too deep; an integer of too many digits
+        raise ValueError(f"params file {p}: not a usable JSON file ({type(exc).__name__})") from None
     if not isinstance(body, dict) or body.get("format") != FORMAT:
         raise ValueError(f"params file {p}: expected a {FORMAT!r} file")
     if body.get("version") != VERSION:
@@ -46,7 +56,12 @@ def load_params_file(path: str | Path) -> dict[str, float]:
     for k, v in params.items():
         if k not in PARAMETER_NAMES:
             raise ValueError(f"params file {p}: unknown arm parameter {k!r}")
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise ValueError(f"params file {p}: parameter {k}: expected a finite number, got {v!r}")
+        try:
+            ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+        except OverflowError:        # an integer beyond any float
+            ok = False
+        if not ok:
+            shown = repr(v) if len(repr(v)) <= 40 else repr(v)[:37] + "..."
+            raise ValueError(f"params file {p}: parameter {k}: expected a finite number, got {shown}")
         out[k] = float(v)
     return out

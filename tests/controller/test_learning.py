@@ -200,3 +200,21 @@ def test_a_learned_arm_model_saves_as_overrides_that_rebuild_it(tmp_path, arm_tr
     learner.save(path)
     rebuilt = ArmModel(NOMINAL.with_values(**load_params_file(path)))
     np.testing.assert_allclose(theta_of(rebuilt), learner.theta, rtol=1e-9, atol=1e-15)
+
+
+def test_an_estimate_no_sweep_could_use_is_not_taken():
+    """A true arm with viscous friction too stiff for one RK4 step of 1 ms (b = 5 N m s/rad,
+    simulated at 20 us): the learner identifies it, and keeps its last usable model instead
+    of handing the sweep one that blows up, saying why."""
+    rng = np.random.default_rng(3)
+    stiff = TRUE.with_values(b1=5.0, b2=5.0, b3=5.0)
+    t = np.arange(1000) * DT
+    U = 0.15 * np.sin(2 * np.pi * rng.uniform(0.5, 2.0, 3) * t[:, None])
+    X = ArmDiscreteModel(ArmModel(stiff), DT, substeps=50).rollout(np.array(X0), U)
+    learner = nominal_learner()
+    prior = learner.model
+    learner.update(X, U)
+    r = learner.report()
+    assert learner.model is prior and not r["updated"]
+    assert "one RK4 step of 1 ms grows" in r["rejected"]
+    assert ArmDiscreteModel(ArmModel(stiff), DT).problem_with_it()   # what it would have been

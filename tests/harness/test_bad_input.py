@@ -577,3 +577,98 @@ def test_a_session_log_holds_its_model_file_not_a_path(tmp_path):
         stored = tomllib.loads(log.config_toml())["model"]
         assert stored.get("params_file", "") == "" and stored["params"] == {"b1": 0.004, "b2": 0.003}, name
     assert open_log(tmp_path / "s.mcap").metadata["session"]["model.params_file"] == str(model)
+
+
+# ---- a model file that passes the parameter checks cannot crash a session
+
+def model_file(tmp_path, text: str, name="m.json") -> Path:
+    p = tmp_path / name
+    p.write_text('{"format": "hil-oc model parameters", "version": 1, "params": ' + text + "}")
+    return p
+
+
+@pytest.mark.parametrize("params, message", [
+    ('{"m1": 1e300}', "mass matrix is not positive definite over the workspace"),
+    ('{"b1": 50, "b2": 50, "b3": 50}', "one RK4 step of 1 ms grows by"),
+    ('{"k1": 1e9}', "one RK4 step of 1 ms grows by"),
+])
+def test_a_model_no_sweep_could_use_is_refused_at_the_start(tmp_path, params, message):
+    """These passed the parameter checks and crashed after trial 0 (LinAlgError)."""
+    f = model_file(tmp_path, params)
+    r = hil("run", "--set", f"model.params_file={f}", "--out", tmp_path, "--name", "s")
+    one_line_error(r, "config model", str(f), "the model cannot be used", message)
+    assert not (tmp_path / "s.mcap").exists()
+
+
+def test_a_stiff_model_is_usable_with_enough_substeps():
+    from harness.config import from_dict
+    with pytest.raises(UserError, match="raise model.substeps"):
+        from_dict({"model": {"params": {"b1": 5.0, "b2": 5.0, "b3": 5.0}}})
+    from_dict({"model": {"params": {"b1": 5.0, "b2": 5.0, "b3": 5.0}, "substeps": 20}})   # RK4 at 50 us: stable
+
+
+@pytest.mark.parametrize("text, message", [
+    ('{"m1": ' + "9" * 400 + "}", "parameter m1: expected a finite number, got 999"),
+    ("[" * 100_000 + "]" * 100_000, "not a usable JSON file (RecursionError)"),
+])
+def test_a_model_file_that_cannot_be_loaded_is_one_line(tmp_path, text, message):
+    f = model_file(tmp_path, text)
+    one_line_error(hil("run", "--set", f"model.params_file={f}", "--out", tmp_path), message)
+
+
+def test_a_model_file_has_a_size_cap(tmp_path):
+    big = tmp_path / "big.json"
+    big.write_text(" " * (2 << 20) + "{}")
+    for f in (big, "/dev/zero"):      # /dev/zero: was killed for memory
+        one_line_error(hil("run", "--set", f"model.params_file={f}", "--out", tmp_path),
+                       "larger than 1024 KiB")
+
+
+def test_a_huge_integer_in_the_toml_model_table_is_one_line(tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[model]\nparams = {m1 = " + "9" * 400 + "}\n")
+    one_line_error(hil("run", "--config", cfg, "--out", tmp_path), "model.params.m1: expected a finite number")
+
+
+def test_massless_links_learn_without_crashing(tmp_path, virtual_bus):
+    """m1 = m2 = m3 = 0 (the motors' and the tip's masses remain) crashed the learner after
+    trial 0 (c2x = inf: a COM from a first moment over zero mass)."""
+    f = model_file(tmp_path, '{"m1": 0, "m2": 0, "m3": 0}')
+    cfg = short_config(tmp_path, virtual_bus, model={"params_file": str(f)}, method={"max_trials": 3},
+                       output={"name": "s"})
+    res = Session(cfg, out=quiet).run()
+    assert len(res.outcomes) == 3 and all(o.cost == o.cost for o in res.outcomes)
+
+
+def test_a_numerical_failure_in_a_sweep_aborts_cleanly(tmp_path, virtual_bus, monkeypatch):
+    """Injected: the sweep before trial 1 raises LinAlgError (as an unusable model did). The
+    session stops with one line, trial 0 is in the log, complete, and after it the drives got
+    nothing but the safe state (every RPDO after trial 0: controlword 0, torque 0)."""
+    import numpy as np
+    import harness.session as session
+    from harness.log.analyze import open_log
+
+    real = session.build_method
+
+    def failing(*a, **k):
+        m = real(*a, **k)
+        policy = m.next_policy
+
+        def next_policy():
+            if m.outcomes:
+                raise np.linalg.LinAlgError("Matrix is not positive definite")
+            return policy()
+        m.next_policy = next_policy
+        return m
+    monkeypatch.setattr(session, "build_method", failing)
+    cfg = short_config(tmp_path, virtual_bus, output={"name": "s"}, method={"max_trials": 3})
+    with pytest.raises(UserError, match=r"session aborted: before trial 1: the sweep failed numerically "
+                                        r"\(LinAlgError: Matrix is not positive definite\)"):
+        Session(cfg, out=quiet).run()
+    log = open_log(tmp_path / "s.mcap")
+    assert not log.truncated and not log.damaged
+    assert [t["trial"] for t in log.trials() if t["complete"]] == [0]
+    assert any(m["kind"] == "aborted" for _, m in log.topic("/session/event"))
+    fr = log.frames()
+    rpdo = fr[(fr["id"] >= 0x201) & (fr["id"] <= 0x203) & (fr["trial"] >= 1)]
+    assert all(not any(bytes(r["data"][:r["dlc"]])) for r in rpdo), rpdo

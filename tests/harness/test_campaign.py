@@ -224,3 +224,80 @@ def test_the_shipped_example_is_valid(tmp_path):
     import harness
     camp = load_campaign(Path(harness.__file__).parent / "campaigns" / "robustness.toml", tmp_path)
     assert len(camp.points) == 60 and {p.config.method.name for p in camp.points} == {"hiloc", "fb", "rti"}
+
+
+@pytest.fixture
+def not_dask():
+    """Two servers on loopback that are not Dask: one answers any connection with HTTP bytes,
+    one accepts and never speaks."""
+    import socket
+    import threading
+    servers, held = [], []
+
+    def serve(sock, reply):
+        while True:
+            try:
+                c, _ = sock.accept()
+            except OSError:
+                return
+            held.append(c)
+            if reply:
+                c.sendall(b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n" * 4)
+
+    ports = {}
+    for name, reply in (("bytes", True), ("silent", False)):
+        s = socket.socket()
+        s.bind(("127.0.0.1", 0))
+        s.listen(8)
+        servers.append(s)
+        ports[name] = s.getsockname()[1]
+        threading.Thread(target=serve, args=(s, reply), daemon=True).start()
+    yield ports
+    for s in servers + held:
+        s.close()
+
+
+def test_a_scheduler_that_is_not_dask_is_one_line(tmp_path, not_dask):
+    """It was `_ArrayMemoryError: Unable to allocate 3.07 EiB` (a peer's bytes read as a
+    length), and a silent peer hung past 90 s despite the 10 s timeout."""
+    f = campaign_file(tmp_path, '[grid]\n"method.name" = ["hiloc"]\n')
+    r = subprocess.run(HIL + ["campaign", str(f), "--out", str(tmp_path / "out"),
+                              "--scheduler", f"tcp://127.0.0.1:{not_dask['bytes']}"],
+                       capture_output=True, text=True, timeout=120)
+    lines = r.stderr.strip().splitlines()     # the campaign's first line, then the error
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert [x for x in lines if x.startswith("hil: error:")] == lines[-1:], lines
+    assert "something answered, but not a Dask scheduler" in lines[-1], lines
+
+
+def test_a_silent_scheduler_is_given_up_on_at_the_timeout(not_dask, monkeypatch):
+    from harness import campaign
+    monkeypatch.setattr(campaign, "CONNECT_TIMEOUT_S", 0.5)
+    with pytest.raises(UserError, match=r"no Dask scheduler answered within 0.5 s"):
+        with campaign.engine(scheduler=f"tcp://127.0.0.1:{not_dask['silent']}"):
+            pass
+
+
+def test_a_grid_above_the_cap_is_refused_before_any_point_is_built(tmp_path):
+    vals = ", ".join(str(0.1 + i * 1e-4) for i in range(1000))
+    f = campaign_file(tmp_path, f'[grid]\n"plant.params.m_ee" = [{vals}]\n"plant.params.m1" = [{vals}]\n')
+    r = subprocess.run(HIL + ["campaign", str(f), "--out", str(tmp_path / "out"), "--no-run"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        f"hil: error: campaign {f}: 1000000 points (1000 x 1000); at most 100000 in one campaign: "
+        "split it, or sample the space ([sample] samples = ...)"]
+
+
+def test_checking_many_points_says_how_far_it_got(tmp_path, monkeypatch):
+    """2500 points (above PROGRESS_FROM): a line before, progress lines while (the interval
+    set to 0 here: every point would print, so the test never waits on the clock), a line after."""
+    from harness import campaign
+    monkeypatch.setattr(campaign, "PROGRESS_S", -1.0)
+    vals = ", ".join(str(0.1 + i * 1e-3) for i in range(50))
+    f = campaign_file(tmp_path, f'[grid]\n"plant.params.m_ee" = [{vals}]\n"plant.params.m1" = [{vals}]\n')
+    err = io.StringIO()
+    camp = load_campaign(f, tmp_path / "out", stream=err)
+    lines = err.getvalue().splitlines()
+    assert len(camp.points) == 2500 and len({p.name for p in camp.points}) == 2500
+    assert lines[0] == "campaign c: checking 2500 points ..." and lines[-1].startswith("campaign c: 2500 points checked in")
+    assert lines[1].startswith("campaign c: checked 0/2500 points") and len(lines) == 2502
