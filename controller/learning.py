@@ -52,6 +52,10 @@ ZERO_SCALES = {"visc": 0.01, "tau_c": 0.01, "k": 0.01}
 # turns Coulomb friction into viscous
 V_C_SPAN = 4.0
 V_C_POINTS = 9
+# The inertial base parameters (the rest, friction and cables near 0, have no relative
+# scale) and how well the data must know them for the estimate to count as identified
+INERTIAL = ("D11", "D22", "D33", "sx2", "sx3")
+TRUST_REL_STD = 0.10
 
 
 # ---- the arm --------------------------------------------------------------------------
@@ -284,7 +288,24 @@ class ArmLearner:
                 "params": self.overrides(),
                 "residual_rms": [float(v) for v in self.residual_rms],
                 "residual_rel": [float(a / b) if b > 0 else 0.0 for a, b in zip(self.residual_rms, rms_u)],
-                "clamped": list(clamped or [])}
+                "clamped": list(clamped or []), "trust": self.trust()}
+
+    def trust(self) -> dict:
+        """How far the data determine the estimate: each inertial base parameter's posterior
+        std relative to its value. Identified when all are within TRUST_REL_STD; otherwise
+        the estimate is mostly the prior plus noise (3 trials of 1 s, the first at u = 0:
+        12-17 %; 6 trials of 4 s: 3-6 %), no better than the nominal model, which is itself
+        up to 15 % off (D33)."""
+        if not hasattr(self, "theta"):
+            return {"identified": False, "why": "no trial excited the arm (no estimate)",
+                    "limit": TRUST_REL_STD, "rel_std": {}}
+        std = np.sqrt(np.diag(self.cov))
+        rel = {k: float(sd / max(abs(v), 1e-12)) for k, v, sd in zip(ARM_THETA, self.theta, std)}
+        worst = max(INERTIAL, key=rel.get)
+        ok = rel[worst] <= TRUST_REL_STD
+        why = "" if ok else (f"{worst} known to +-{rel[worst]:.0%} only (at most {TRUST_REL_STD:.0%}) "
+                             f"from {self.trials} trials, {self.rows} samples")
+        return {"identified": ok, "why": why, "limit": TRUST_REL_STD, "rel_std": rel}
 
     def overrides(self) -> dict[str, float]:
         """The learned model as parameter-table overrides of the prior (changed values only)."""
@@ -296,8 +317,8 @@ class ArmLearner:
 
     def save(self, path: str | Path) -> None:
         r = self._report
-        save_params_file(path, self.overrides(), trials=self.trials,
-                         residual_rms=r.get("residual_rms"), base=r.get("base"),
+        save_params_file(path, self.overrides(), trials=self.trials, samples=self.rows,
+                         trust=self.trust(), residual_rms=r.get("residual_rms"), base=r.get("base"),
                          base_std=r.get("base_std"))
 
 

@@ -42,6 +42,7 @@ from harness.log.writer import LogExists, McapLog, exists_message, stamp
 from harness.methods import build_method, entry as method_entry
 from harness.trial import FrameBuffer, run_trial
 from plants.errors import UserError
+from plants.params_file import params_file_warning
 
 
 def too_many_missed(filled: int, N: int, fraction: float) -> bool:
@@ -142,6 +143,7 @@ class Session:
 
     def run(self) -> SessionResult:
         self._inputs = {}
+        self._warnings: list[str] = []
         if self.config.model.params_file:   # the log holds its values, and where they came from
             f = Path(self.config.model.params_file)
             try:
@@ -149,6 +151,7 @@ class Session:
             except OSError as exc:
                 raise UserError(f"config model.params_file {f}: {exc.strerror or exc}") from None
             self._inputs = {"model.params_file": str(f), "model.params_file.sha256": digest}
+            self._warnings.append(params_file_warning(f))
         cfg = self.config = self.config.self_contained()
         problem = cfg.make_problem()
         model = self._model = cfg.make_model()
@@ -176,8 +179,9 @@ class Session:
 
         if threading_main():
             signal.signal(signal.SIGTERM, on_term)
-        if cfg.wire.warning():
-            print(f"hil: warning: {cfg.wire.warning()}", file=sys.stderr, flush=True)
+        self._warnings = [w for w in (*self._warnings, cfg.wire.warning()) if w]
+        for w in self._warnings:
+            print(f"hil: warning: {w}", file=sys.stderr, flush=True)
         rig = log = None
         discard = False
         self._started = False
@@ -204,6 +208,8 @@ class Session:
             now = time.time_ns()
             log.put("/session/event", now, {"timestamp": stamp(now), "kind": "start",
                                             "text": f"{cfg.method.name} on {cfg.wire.bus}, offline {offline_s:.1f} s"})
+            for w in self._warnings:
+                log.put("/session/event", now, {"timestamp": stamp(now), "kind": "warning", "text": w})
             if self.old_log is not None:
                 keep = {t["trial"] for t in self.replay}
                 for topic, t_ns, raw in self.old_log.raw_records():
@@ -222,7 +228,10 @@ class Session:
             if isinstance(method, LearningMethod) and method.model_reports:
                 # the learned model, for a later session's [model] params_file
                 method.learner.save(path.with_suffix(".params.json"))
-                self.out(f"learned model: {path.with_suffix('.params.json')}")
+                trust = getattr(method.learner, "trust", lambda: {"identified": True})()
+                self.out(f"learned model: {path.with_suffix('.params.json')}"
+                         + ("" if trust["identified"] else f" (not identified: {trust['why']}; "
+                            "a session that loads it is warned)"))
         except KeyboardInterrupt as exc:
             if log is None:
                 raise

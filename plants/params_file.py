@@ -65,3 +65,15 @@ def load_params_file(path: str | Path) -> dict[str, float]:
             raise ValueError(f"params file {p}: parameter {k}: expected a finite number, got {shown}")
         out[k] = float(v)
     return out
+
+
+def params_file_warning(path: str | Path) -> str:
+    """What a learned-model file says of its own estimate, when the learner did not trust
+    it ("" otherwise, and for files written before it said so); the file is checked by
+    load_params_file first."""
+    body = json.loads(Path(path).read_bytes().decode())
+    trust = body.get("trust")
+    if isinstance(trust, dict) and trust.get("identified") is False:
+        return (f"model file {path}: the learner did not identify this model ({trust.get('why') or 'no reason given'}); "
+                "it may be worse than the nominal one")
+    return ""

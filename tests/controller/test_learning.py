@@ -218,3 +218,28 @@ def test_an_estimate_no_sweep_could_use_is_not_taken():
     assert learner.model is prior and not r["updated"]
     assert "one RK4 step of 1 ms grows" in r["rejected"]
     assert ArmDiscreteModel(ArmModel(stiff), DT).problem_with_it()   # what it would have been
+
+
+def test_the_learner_says_how_far_it_trusts_its_estimate(arm_trials, tmp_path):
+    """Three 3 s multi-sine trials determine the inertias to a few per cent: identified.
+    0.4 s of one of them in 12-bit counts leaves them to the prior: not identified, and the saved
+    file says so, so loading it warns (plants.params_file.params_file_warning)."""
+    from plants.params_file import params_file_warning
+    full = nominal_learner()
+    for X, U in arm_trials:
+        full.update(X, U)
+    short = nominal_learner()
+    X, U = arm_trials[0]
+    Xq = X[:401].copy()
+    Xq[:, :3] = np.round(Xq[:, :3] / COUNT) * COUNT       # 12-bit angles, 0.4 s of them
+    short.update(Xq, U[:400])
+    assert full.trust()["identified"] and not full.trust()["why"]
+    t = short.trust()
+    assert not t["identified"] and "known to +-" in t["why"] and "from 1 trials" in t["why"]
+    assert max(t["rel_std"][k] for k in ("D11", "D22", "D33", "sx2", "sx3")) > t["limit"]
+    for learner, name in ((full, "full.json"), (short, "short.json")):
+        learner.save(tmp_path / name)
+        load_params_file(tmp_path / name)        # both load
+    assert params_file_warning(tmp_path / "full.json") == ""
+    assert "the learner did not identify this model" in params_file_warning(tmp_path / "short.json")
+    assert not nominal_learner().trust()["identified"]     # no trial yet: nothing to trust

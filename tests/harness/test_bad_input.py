@@ -672,3 +672,17 @@ def test_a_numerical_failure_in_a_sweep_aborts_cleanly(tmp_path, virtual_bus, mo
     fr = log.frames()
     rpdo = fr[(fr["id"] >= 0x201) & (fr["id"] <= 0x203) & (fr["trial"] >= 1)]
     assert all(not any(bytes(r["data"][:r["dlc"]])) for r in rpdo), rpdo
+
+
+def test_a_model_the_learner_did_not_identify_is_loaded_with_a_warning(tmp_path):
+    from harness.log.analyze import open_log
+    from plants.params_file import save_params_file
+    f = tmp_path / "m.json"
+    save_params_file(f, {"b1": 0.004}, trust={"identified": False, "why": "D11 known to +-16% only"})
+    r = hil("run", "--set", f"model.params_file={f}", "--set", "task.T=0.05", "--trials", "1",
+            "--out", tmp_path, "--name", "s")
+    assert r.returncode == 0, r.stderr
+    warn = [x for x in r.stderr.splitlines() if x.startswith("hil: warning: ")]
+    assert len(warn) == 1 and "did not identify this model (D11 known to +-16% only)" in warn[0], r.stderr
+    events = [m for _, m in open_log(tmp_path / "s.mcap").topic("/session/event") if m["kind"] == "warning"]
+    assert [m["text"] for m in events] == [warn[0].removeprefix("hil: warning: ")]
