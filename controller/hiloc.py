@@ -309,15 +309,15 @@ class HILOCSettings(Settings):
     (trust region, the Riccati sweep, alpha on the feedforward, learning); `sweep`,
     `feedback` and `learning` left at "auto" follow it."""
 
-    hessian: Hessian = choice(Hessian.DDP)
+    hessian: Hessian = choice(Hessian.DDP)       # the per-step QP Hessian: DDP form, or the paper's literal l_uu
     h_floor: float = number(0.0, lo=0.0, hi=1.0)    # relative eigenvalue floor of the QP Hessian
     coupling: float = number(1.0, lo=0.0, hi=1.0)   # scale of the du^{i-1} term of (20); 1 = paper
     alpha0: float = number(1.0, lo=1e-9, hi=1.0)    # alpha of the first trial with the online QP
     alpha_next: float = number(0.0, lo=0.0, hi=1.0)  # after the first accepted (0: alpha0's chain)
-    alpha_max: float = number(1.0, lo=1e-9, hi=1.0)
-    alpha_grow: float = number(1.0, lo=1.0, hi=16.0)
+    alpha_max: float = number(1.0, lo=1e-9, hi=1.0)  # the largest step alpha
+    alpha_grow: float = number(1.0, lo=1.0, hi=16.0)  # alpha's factor after alpha_patience accepted trials
     alpha_patience: int = number(1, positive=True, integer=True)  # accepted in a row before growth
-    alpha_min: float = number(1.0 / 1024, positive=True)
+    alpha_min: float = number(1.0 / 1024, positive=True)   # below it the iteration stops (no decrease with this model)
     eps_I: float = number(1e-9, nonneg=True)     # relative to the reference cost
     eps_u: float = number(1e-6, nonneg=True)     # on sum_k ||du_k||, in control units
     max_trials: int = number(50, positive=True, integer=True)   # the initial trial included

@@ -96,7 +96,7 @@ class HomingMode(StrEnum):
 class HomingSettings(Settings):
     """The [homing] section: how the arm gets back to x0 between trials."""
 
-    mode: HomingMode = choice(HomingMode.AUTO)
+    mode: HomingMode = choice(HomingMode.AUTO)   # auto: the bench's reset where there is one, else homing; home: always home; reset: require a bench reset
     # 3 counts = 4.6 mrad per joint, ~2.5 mm at the tip of the stretched arm per joint: a
     # start error well below a trial's tracking error, and reachable against Coulomb friction
     # (coulomb_min's spring reaches its full torque 1.5 counts off)
@@ -113,7 +113,7 @@ class HomingSettings(Settings):
     # (M11 kd1 * a 0.14 rad/s count blip = 0.18 N m unfiltered); all loops stay far below
     # the damping filter (63 rad/s) and the estimator (2 pi 40 = 251 rad/s)
     kp: tuple = vector((25.0, 64.0, 256.0), 3, positive=True)
-    kd: tuple = vector((10.0, 16.0, 32.0), 3, positive=True)
+    kd: tuple = vector((10.0, 16.0, 32.0), 3, positive=True)   # 1/s per joint, the PD's damping (see kp above)
     # N m per joint: the Coulomb friction compensated at least, where the model knows less.
     # NOMINAL knows none; real joints have a few per cent of the 0.2 N m box (bearings,
     # motor); 5 mN m = 2.5 % of it. Near the target it acts as a spring saturating at this

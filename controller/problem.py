@@ -412,13 +412,13 @@ MAX_WEIGHT = 1e12
 class ArmTask(Settings):
     """The reaching task of Section VI (the [task] section); `problem()` builds it."""
 
-    T: float = number(4.0, positive=True)
-    dt: float = number(1e-3, positive=True)
-    Q: tuple = vector((500.0, 100.0), 2, positive=True)
-    R: tuple = vector((1.0, 1.0, 50.0), 3, positive=True)
-    u_max: float = number(TORQUE_LIMIT, positive=True)
-    lift: float = number(0.2)
-    gauss_newton: bool = flag(True)
+    T: float = number(4.0, positive=True)           # s, a trial's duration (a multiple of dt)
+    dt: float = number(1e-3, positive=True)         # s, the control period (SYNC period)
+    Q: tuple = vector((500.0, 100.0), 2, positive=True)     # 1/m^2 s, weights of the x_E, y_E tracking error
+    R: tuple = vector((1.0, 1.0, 50.0), 3, positive=True)   # 1/(N m)^2 s, weights of the three torques
+    u_max: float = number(TORQUE_LIMIT, positive=True)     # N m, the torque box +-u_max (at most the drives')
+    lift: float = number(0.2)                       # m, how far the desired path lifts y_E (eq. 27)
+    gauss_newton: bool = flag(True)                 # the cost's Hessian without the kinematics' curvature
 
     def check(self) -> None:
         steps = self.T / self.dt
@@ -448,9 +448,9 @@ class ArmTask(Settings):
 class ModelSettings(Settings):
     """The controller's model (the [model] section): a preset, overrides, RK4 substeps."""
 
-    preset: Preset = choice(Preset.NOMINAL)
-    params: dict = table(check_arm_overrides)
-    substeps: int = number(1, positive=True, integer=True)
+    preset: Preset = choice(Preset.NOMINAL)          # the parameter table the model starts from (plants/params.py)
+    params: dict = table(check_arm_overrides)        # arm parameter overrides of the preset, NAME = value (SI)
+    substeps: int = number(1, positive=True, integer=True)   # RK4 steps per control period in the model
     params_file: str = text("")   # a learned model (plants.params_file): under `params`
 
     def check(self) -> None:

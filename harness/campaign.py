@@ -34,6 +34,7 @@ import math
 import os
 from pathlib import Path
 import re
+import signal
 import sys
 import threading
 import time
@@ -44,7 +45,7 @@ from harness import campaign_report
 from harness.config import SECTIONS, Config, load, parse_sets, read_toml
 from harness.methods import build_method, entry as method_entry
 from harness.outputs import Progress, duration, file_errors, output_file
-from harness.session import Session
+from harness.session import Session, Terminated, threading_main
 from plants.errors import UserError
 
 DISTRIBUTIONS = ("uniform", "normal", "choice")
@@ -652,24 +653,55 @@ def workers_of(args) -> int:
 
 # ---- the command ---------------------------------------------------------------------------
 
+def dashboard_port(text: str | None) -> int | None:
+    """The dashboard's port (None: off). Dask serves it only with bokeh installed (the
+    `dashboard` extra): without it the default is off, and asking for it is a warning."""
+    import importlib.util
+    if text == "off":
+        return None
+    port = _port(text or str(DASHBOARD_PORT))
+    if importlib.util.find_spec("bokeh") is None:
+        if text is not None:
+            print("hil: warning: --dashboard needs bokeh (pip install -e '.[dashboard]'); no dashboard",
+                  file=sys.stderr, flush=True)
+        return None
+    return port
+
+
 def cmd(args) -> int:
     camp = load_campaign(args.file, args.out, parse_sets(args.set))
-    dashboard = None if args.dashboard == "off" else _port(args.dashboard)
+    dashboard = dashboard_port(args.dashboard)
     if args.report:
         output_file(str(Path(args.report) / "x"))   # its folder, before the sessions
+    interrupted = 0
     if args.no_run:
         rows = [p.row(r) for p in camp.points if (r := read_row(p)) is not None]
         if not rows:
             raise UserError(f"campaign {camp.name}: no results in {camp.folder} yet; run it without --no-run")
     else:
-        rows = run_campaign(camp, workers=workers_of(args), scheduler=args.scheduler, fresh=args.fresh,
-                            retry_failed=args.retry_failed, dashboard=dashboard)
+        def on_term(signum, frame):
+            raise Terminated
+        old = signal.signal(signal.SIGTERM, on_term) if threading_main() else None
+        try:
+            rows = run_campaign(camp, workers=workers_of(args), scheduler=args.scheduler, fresh=args.fresh,
+                                retry_failed=args.retry_failed, dashboard=dashboard)
+        except KeyboardInterrupt as exc:   # Ctrl-C, SIGTERM: the report of what finished
+            interrupted = 143 if isinstance(exc, Terminated) else 130
+            rows = [p.row(r) for p in camp.points if (r := read_row(p)) is not None]
+            partial = [p for p in camp.points if p.log.exists() and not p.result.exists()]
+            print(f"campaign {camp.name}: interrupted: {len(rows)} of {len(camp.points)} points finished"
+                  + (f"; {len(partial)} unfinished points left partial logs in {camp.folder} (each "
+                     "is replaced when the campaign runs again)" if partial else ""), file=sys.stderr, flush=True)
+        finally:
+            if old is not None:
+                signal.signal(signal.SIGTERM, old)
     campaign_report.print_summary(rows, len(camp.points))
-    print(f"results: {camp.folder / 'results.csv'} (and results.parquet)")
-    if args.report:
+    if rows:
+        print(f"results: {camp.folder / 'results.csv'} (and results.parquet)")
+    if args.report and rows:
         for path in campaign_report.plot(rows, camp, args.report):
             print(f"wrote {path}")
-    return 0
+    return interrupted
 
 
 def _port(text: str) -> int:
@@ -691,6 +723,7 @@ def register(sub) -> None:
     c.add_argument("--no-run", action="store_true", help="only report the results there are")
     c.add_argument("--fresh", action="store_true", help="run every point again, ignoring earlier results")
     c.add_argument("--retry-failed", action="store_true", help="run the failed points again")
-    c.add_argument("--dashboard", default=str(DASHBOARD_PORT), metavar="PORT",
-                   help=f"the local cluster's dashboard port on 127.0.0.1 (default {DASHBOARD_PORT}; off)")
+    c.add_argument("--dashboard", default=None, metavar="PORT",
+                   help=f"the local cluster's dashboard port on 127.0.0.1 (default {DASHBOARD_PORT} when "
+                        "bokeh is installed, the 'dashboard' extra; off)")
     c.set_defaults(func=file_errors(cmd))

@@ -193,9 +193,13 @@ def plot(rows: list[dict], camp, out_dir: str | Path) -> list[Path]:
                           medianprops={"color": colors[m]})
             ax[0].plot(x + rng.uniform(-0.25, 0.25, len(c)) * width, c, "o", ms=3, mfc="none",
                        color=colors[m], label=method_label(m) if g == 0 else None)
-    ax[0].set_xticks(range(len(groups)), [", ".join(f"{a.split('.')[-1]}={v:g}" if isinstance(v, float)
-                                                    else f"{a.split('.')[-1]}={v}" for a, v in zip(variants, k))
-                                          for k in groups] if variants else ["all points"])
+    if variants:
+        ax[0].set_xticks(range(len(groups)), [", ".join(f"{a.split('.')[-1]}={v:g}" if isinstance(v, float)
+                                                        else f"{a.split('.')[-1]}={v}" for a, v in zip(variants, k))
+                                              for k in groups])
+    else:   # one group: a tick per method, under its box
+        ax[0].set_xticks([(i - (len(methods) - 1) / 2) * width for i in range(len(methods))],
+                         [method_label(m) for m in methods])
     ax[0].set_yscale("log")
     ax[0].set_ylabel("best trial's true cost")
     ax[0].set_title(f"best cost per method ({len(ok)} points)")
@@ -218,6 +222,7 @@ def plot(rows: list[dict], camp, out_dir: str | Path) -> list[Path]:
     ax[1].set_title("true cost per trial (band: p10-p90)")
     ax[1].legend(fontsize=8)
     # (c): trials-to-threshold, for the methods that iterate
+    drawn = reached = 0
     for m, rs in methods.items():
         n = max((r["trials"] for r in rs), default=1)
         if n < 2:
@@ -227,11 +232,19 @@ def plot(rows: list[dict], camp, out_dir: str | Path) -> list[Path]:
         share = [sum(v <= x for v in t) / len(rs) for x in xs]
         ax[2].step(xs, share, where="post", color=colors[m],
                    label=f"{method_label(m)} ({len(t)}/{len(rs)} reach it)")
+        drawn, reached = drawn + 1, reached + len(t)
+    if not reached:   # a flat line at 0 would look like a plotting fault
+        ax[2].text(0.5, 0.5, "no point of an iterating method got 90 % below its first trial"
+                   if drawn else "no method here iterates (one trial each)",
+                   transform=ax[2].transAxes, ha="center", va="center", wrap=True, fontsize=9)
     ax[2].set_ylim(-0.02, 1.02)
+    for a in ax[1:]:
+        a.xaxis.get_major_locator().set_params(integer=True)
     ax[2].set_xlabel("trials run")
     ax[2].set_ylabel("share of points")
     ax[2].set_title("90 % below the first trial's true cost")
-    ax[2].legend(fontsize=8)
+    if drawn:
+        ax[2].legend(fontsize=8)
     fig.suptitle(f"campaign {camp.name}")
     fig.tight_layout()
     path = out / f"campaign_{camp.name}.png"

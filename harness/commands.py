@@ -16,8 +16,10 @@ from harness.bench.session import register as register_session_bench
 from harness.campaign import add_engine_options, register as register_campaign
 from harness.config import load, load_config, parse_sets
 from harness.homing import home, start_check
-from harness.log.analyze import (SUMMARY_COLUMNS, compare, damage_line, export, open_log, plot_session,
-                                  print_summary, summarize)
+from harness.log.analyze import (EXPORT_FORMATS, SUMMARY_COLUMNS, damage_line, export, open_log, print_summary,
+                                  summarize)
+from harness.log.plots import compare, plot_session
+from harness.methods import entry as method_entry
 from harness.outputs import file_errors, report_stream, write_json
 from harness.replay import register as register_replay
 from harness.session import Session
@@ -70,6 +72,8 @@ def register(sub) -> None:
     show = csub.add_parser("show", help="print the effective configuration as TOML")
     show.add_argument("file", nargs="?", help="TOML configuration (default: the built-in defaults)")
     show.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override one field")
+    show.add_argument("--explain", action="store_true",
+                      help="each field with its rule, default and meaning (as TOML comments)")
     show.set_defaults(func=_config_show)
 
     an = sub.add_parser("analyze", help="summarise a session log (cost, timing, frames); --plot for figures")
@@ -85,7 +89,7 @@ def register(sub) -> None:
 
     ex = sub.add_parser("export", help="write a log's CAN traffic as BLF, ASC or candump .log")
     ex.add_argument("log", help="session .mcap file")
-    ex.add_argument("--format", choices=("blf", "asc", "log"), required=True)
+    ex.add_argument("--format", choices=EXPORT_FORMATS, required=True)
     ex.add_argument("--out", metavar="FILE", help="output file (default: the log's name with the format suffix)")
     ex.set_defaults(func=_export)
 
@@ -161,7 +165,11 @@ def _run(args):
         session = Session.resume(args.resume, max_trials=args.trials)
         print(f"resuming {args.resume}: {len(session.replay)} completed trials replayed")
     else:
-        session = Session(load_config(args), overwrite=args.overwrite)
+        cfg = load_config(args)
+        if args.trials is not None and args.trials != 1 and method_entry(cfg.method.name).one_trial:
+            print(f"hil: warning: --trials {args.trials}: {cfg.method.name} runs one trial (it does not "
+                  "learn between trials); the budget does not apply", file=sys.stderr, flush=True)
+        session = Session(cfg, overwrite=args.overwrite)
     res = session.run()
     print(f"{'interrupted' if res.interrupted else 'finished'}: {len(res.outcomes)} trials, "
           f"{sum(o.accepted for o in res.outcomes)} accepted, best cost {res.best_cost:.6g}"
@@ -192,7 +200,7 @@ def _config_show(args):
     sets = parse_sets(args.set)
     if sets:
         cfg = cfg.with_overrides(**sets)
-    sys.stdout.write(cfg.to_toml())
+    sys.stdout.write(cfg.to_toml(explain=args.explain))
     return 0
 
 
@@ -222,7 +230,8 @@ def _compare(args):
 
 @file_errors
 def _export(args):
-    print(f"wrote {export(args.log, args.format, args.out)}")
+    dest, n = export(args.log, args.format, args.out)
+    print(f"wrote {dest} ({n} frames)")
     return 0
 
 

@@ -30,7 +30,7 @@ from controller.problem import ArmTask, ModelSettings, model_problem
 from harness import methods
 from harness.outputs import name_problem
 from plants.errors import UserError
-from plants.fields import Settings, SettingError, number, redefault, table, text
+from plants.fields import Settings, SettingError, explain as explain_fields, number, redefault, table, text
 from plants.params import parse_overrides
 from plants.params_file import load_params_file
 
@@ -56,9 +56,9 @@ class MethodSettings(HILOCSettings):
     coupling: float = redefault(HILOCSettings, "coupling", 0.0)
     alpha0: float = redefault(HILOCSettings, "alpha0", 1.0 / 32)
     max_trials: int = redefault(HILOCSettings, "max_trials", 30)
-    rti_every: int = number(20, positive=True, integer=True)
+    rti_every: int = number(20, positive=True, integer=True)   # steps between RTI-MPC's QP solves
     rti_horizon: int = number(0, nonneg=True, integer=True)   # steps; 0 = the rest of the task
-    alg1_max_iter: int = number(300, positive=True, integer=True)
+    alg1_max_iter: int = number(300, positive=True, integer=True)   # Algorithm 1's iteration budget (FF, FB, RTI)
 
     def check(self) -> None:
         super().check()
@@ -68,7 +68,7 @@ class MethodSettings(HILOCSettings):
 
 @dataclass(frozen=True)
 class OutputSettings(Settings):
-    dir: str = text("logs")
+    dir: str = text("logs")   # the folder of the logs (and of the Algorithm 1 cache, .cache)
     name: str = text("")      # the log's file stem ("": date-time-method)
 
     def check(self) -> None:
@@ -98,11 +98,20 @@ class Config:
         """The sections (the faults are `faults`, a list: see to_toml)."""
         return {f.name: getattr(self, f.name).as_dict() for f in fields(self) if f.name in SECTIONS}
 
-    def to_toml(self) -> str:
+    def to_toml(self, explain: bool = False) -> str:
+        """The configuration as TOML; `explain`: each field with a comment saying its rule,
+        its default and what it means (from the settings' own declarations: plants.fields)."""
         lines = []
         for sec, body in self.as_dict().items():
             lines.append(f"[{sec}]")
-            lines += [f"{k} = {_toml_value(v)}" for k, v in body.items()]
+            if not explain:
+                lines += [f"{k} = {_toml_value(v)}" for k, v in body.items()]
+            else:
+                defaults = Config().as_dict()[sec]
+                for (k, rule, note) in explain_fields(SECTIONS[sec]):
+                    line = f"{k} = {_toml_value(body[k])}"
+                    d = "" if defaults[k] == body[k] else f", default {_toml_value(defaults[k])}"
+                    lines.append(f"{line:<34} # {rule}{d}" + (f": {note}" if note else ""))
             lines.append("")
         for f in self.faults:
             lines.append("[[faults]]")

@@ -16,6 +16,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
+import time
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 from pathlib import Path
@@ -38,6 +40,25 @@ class MethodEntry:
     build: Callable                # (config, problem, model, cache_dir) -> Method
     uses_alg1: bool = False        # Algorithm 1 on the model first (cached; a campaign fills it once)
     doc: str = ""
+    one_trial: bool = False        # runs one trial whatever the budget (it does not learn)
+
+
+PROGRESS_S = 5.0
+
+
+def _every(seconds: float, budget: int):
+    """Algorithm 1's per-iteration callback: a line on stderr every `seconds` (it takes
+    half a minute at T = 1 s, minutes at 4 s: never silence that long)."""
+    t0 = last = time.monotonic()
+
+    def on_iter(it, cost, step):
+        nonlocal last
+        now = time.monotonic()
+        if now - last >= seconds:
+            last = now
+            print(f"Algorithm 1: iteration {it} of at most {budget}, cost {cost:.6g}, step {step:.3g}, "
+                  f"{now - t0:.0f} s", file=sys.stderr, flush=True)
+    return on_iter
 
 
 def alg1_cached(config, problem, model, cache_dir: Path):
@@ -53,7 +74,8 @@ def alg1_cached(config, problem, model, cache_dir: Path):
         U, X = z["U"], z["X"]
         sweep = Linearization(problem, model, X, U, config.method.hessian).decoupled(np.zeros_like(U))
         return Alg1Result(U, X, float(z["cost"]), int(z["iterations"]), str(z["status"]), sweep)
-    sol = algorithm1(problem, model, hessian=config.method.hessian, max_iter=config.method.alg1_max_iter)
+    sol = algorithm1(problem, model, hessian=config.method.hessian, max_iter=config.method.alg1_max_iter,
+                     on_iter=_every(PROGRESS_S, config.method.alg1_max_iter))
     cache_dir.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")   # never a half-written cache
     np.savez(tmp, U=sol.U, X=sol.X, cost=sol.cost, iterations=sol.iterations, status=sol.status)
@@ -83,9 +105,9 @@ def _rti(config, problem, model, cache_dir):
 
 BUILTIN = (
     MethodEntry("hiloc", "HIL-OC", _hiloc, doc="Algorithm 2: sweep between trials, one QP per step"),
-    MethodEntry("ff", "FF", _ff, True, "Algorithm 1's inputs, open loop"),
-    MethodEntry("fb", "FB", _fb, True, "Algorithm 1's inputs with its locally optimal feedback"),
-    MethodEntry("rti", "RTI", _rti, True, "real-time-iteration MPC from Algorithm 1's inputs"),
+    MethodEntry("ff", "FF", _ff, True, "Algorithm 1's inputs, open loop", one_trial=True),
+    MethodEntry("fb", "FB", _fb, True, "Algorithm 1's inputs with its locally optimal feedback", one_trial=True),
+    MethodEntry("rti", "RTI", _rti, True, "real-time-iteration MPC from Algorithm 1's inputs", one_trial=True),
 )
 
 _registry: Optional[dict[str, MethodEntry]] = None

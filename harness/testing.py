@@ -55,6 +55,7 @@ class ScenarioResult:
     output: list[str] = field(default_factory=list)
     verdicts: list[Verdict] = field(default_factory=list)
     stop_signal: int = 0          # the run was told to stop (SIGINT, SIGTERM) during this one
+    started: float = 0.0          # time.time() at its start
 
     @property
     def ok(self) -> bool:
@@ -87,6 +88,11 @@ def scenario_from_dict(d: dict, name: str, path: Optional[Path] = None) -> Scena
     except ConfigError as exc:
         raise UserError(f"{where}: {exc}") from None
     exps = [parse_expectation(e, i, f"{where} expect") for i, e in enumerate(expect)]
+    for e in exps:      # a fault that is not there is a bad file, not a failed verdict
+        k = e.params.get("fault")
+        if k is not None and not k < len(cfg.faults):
+            have = f"faults 0..{len(cfg.faults) - 1}" if cfg.faults else "no [[faults]]"
+            raise UserError(f"{where} expect[{e.index}] ({e.kind}) fault = {k}: the scenario has {have}")
     nm = head.get("name", name)
     if not isinstance(nm, str) or not nm.strip():
         raise UserError(f"{where} [scenario] name: expected a non-empty string")
@@ -141,7 +147,7 @@ def run_scenario(sc: Scenario, out_dir: str | Path = "logs/tests", echo=None) ->
         if echo:
             echo(text)
 
-    t0 = time.perf_counter()
+    t0, started = time.perf_counter(), time.time()
     path = Path(out_dir) / f"{sc.name}.mcap"
     stop = 0
     try:
@@ -154,7 +160,8 @@ def run_scenario(sc: Scenario, out_dir: str | Path = "logs/tests", echo=None) ->
     except Exception as exc:  # noqa: BLE001 - the suite goes on; every verdict is an ERROR
         session = f"error: {type(exc).__name__}: {exc}"
     wall = time.perf_counter() - t0
-    result = ScenarioResult(sc, path if path.is_file() else None, wall, session, lines, stop_signal=stop)
+    result = ScenarioResult(sc, path if path.is_file() else None, wall, session, lines, stop_signal=stop,
+                            started=started)
     if stop:      # told to stop: not judged (its log is complete as far as it went)
         result.verdicts = [Verdict(e, ERROR, f"interrupted ({signal.Signals(stop).name})") for e in sc.expect]
     elif result.log is None:
@@ -165,13 +172,13 @@ def run_scenario(sc: Scenario, out_dir: str | Path = "logs/tests", echo=None) ->
 
 
 def judge_log(log_path: str | Path, sc: Scenario) -> ScenarioResult:
-    t0 = time.perf_counter()
+    t0, started = time.perf_counter(), time.time()
     log = open_log(log_path)
     verdicts = judge(log, sc.expect)
     ab = next((text for _, m in log.topic("/session/event") if m["kind"] == "aborted"
                for text in (m["text"],)), None)
     return ScenarioResult(sc, Path(log_path), time.perf_counter() - t0,
-                          f"aborted: {ab}" if ab else "judged", [], verdicts)
+                          f"aborted: {ab}" if ab else "judged", [], verdicts, started=started)
 
 
 # ---------------------------------------------------------------------------- reports
@@ -179,10 +186,10 @@ def judge_log(log_path: str | Path, sc: Scenario) -> ScenarioResult:
 def table(results: list[ScenarioResult], wall: float) -> str:
     rows = [(r.scenario.name, v.expectation.label, v.verdict, v.detail) for r in results for v in r.verdicts]
     w0 = max([8] + [len(a) for a, *_ in rows])
-    w1 = min(44, max([11] + [len(b) for _, b, *_ in rows]))
+    w1 = max([11] + [len(b) for _, b, *_ in rows])      # whole names: a cut one is ambiguous
     lines = [f"{'scenario':<{w0}}  {'expectation':<{w1}}  verdict  detail"]
     for a, b, c, d in rows:
-        lines.append(f"{a:<{w0}}  {b[:w1]:<{w1}}  {c:<7}  {d}")
+        lines.append(f"{a:<{w0}}  {b:<{w1}}  {c:<7}  {d}")
     n = len(rows)
     fails = sum(1 for r in rows if r[2] == FAIL)
     errs = sum(1 for r in rows if r[2] == ERROR)
@@ -192,16 +199,18 @@ def table(results: list[ScenarioResult], wall: float) -> str:
 
 
 def junit(results: list[ScenarioResult], wall: float) -> ET.ElementTree:
-    """JUnit XML as Jenkins and GitLab read it: testsuites / testsuite (a scenario) /
-    testcase (an expectation) / failure | error, the session's output in system-out."""
+    """JUnit XML in the dialect Jenkins (its junit-10.xsd), GitLab and pytest's junitxml
+    write: testsuites / testsuite (a scenario: its session's wall time and start, ISO 8601
+    local time) / testcase (an expectation: the time to judge it from the log) / failure |
+    error, the session's output in system-out."""
     n = sum(len(r.verdicts) for r in results)
     fails = sum(v.verdict == FAIL for r in results for v in r.verdicts)
     errs = sum(v.verdict == ERROR for r in results for v in r.verdicts)
     root = ET.Element("testsuites", name="hil test", tests=str(n), failures=str(fails),
                       errors=str(errs), time=f"{wall:.3f}")
     host = socket.gethostname()
-    stamp = time.strftime("%Y-%m-%dT%H:%M:%S")
     for r in results:
+        stamp = time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(r.started or time.time()))
         vs = r.verdicts
         suite = ET.SubElement(root, "testsuite", name=r.scenario.name, tests=str(len(vs)),
                               failures=str(sum(v.verdict == FAIL for v in vs)),
@@ -213,7 +222,7 @@ def junit(results: list[ScenarioResult], wall: float) -> ET.ElementTree:
             ET.SubElement(props, "property", name=k, value=str(val or ""))
         for v in vs:
             case = ET.SubElement(suite, "testcase", classname=f"hil.scenarios.{r.scenario.name}",
-                                 name=v.expectation.label, time="0")
+                                 name=v.expectation.label, time=f"{v.judge_s:.6f}")
             if v.verdict == FAIL:
                 ET.SubElement(case, "failure", message=v.detail, type="ExpectationFailed").text = v.detail
             elif v.verdict == ERROR:

@@ -24,6 +24,7 @@ or ERROR (the log cannot answer, e.g. no injection of the fault it refers to). K
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+import time
 from typing import Callable, Optional
 
 from can_bridge.device.cia402 import CW_DISABLE_VOLTAGE, CW_QUICK_STOP, SW_FAULT
@@ -46,6 +47,7 @@ class Verdict:
     verdict: str                  # PASS | FAIL | ERROR
     detail: str
     measured: dict = field(default_factory=dict)
+    judge_s: float = 0.0          # the time it took to judge, from the log
 
     @property
     def ok(self) -> bool:
@@ -501,8 +503,11 @@ def judge(log, expectations) -> list[Verdict]:
     v = LogView(log)
     out = []
     for e in expectations:
+        t = time.perf_counter()
         try:
-            out.append(EXPECTATIONS[e.kind].judge(v, e))
+            verdict = EXPECTATIONS[e.kind].judge(v, e)
         except Exception as exc:   # noqa: BLE001 - a verdict that cannot be computed is an ERROR
-            out.append(Verdict(e, ERROR, f"cannot judge: {type(exc).__name__}: {exc}"))
+            verdict = Verdict(e, ERROR, f"cannot judge: {type(exc).__name__}: {exc}")
+        verdict.judge_s = time.perf_counter() - t
+        out.append(verdict)
     return out

@@ -161,3 +161,79 @@ def redefault(cls: type, name: str, default):
     that serves another problem changes defaults without restating the checks."""
     f = cls.__dataclass_fields__[name]
     return field(default=default, metadata=f.metadata)
+
+
+# ---- what a field means, for `hil config show --explain` ---------------------------------
+
+def rule_text(rule: dict) -> str:
+    """A field's rule in words: "number > 0", "one of a | b", ..."""
+    kind = rule["kind"]
+    if kind == "number":
+        what = "integer" if rule["integer"] else "number"
+        if rule["positive"]:
+            return f"{what} > 0"
+        if rule["nonneg"]:
+            return f"{what} >= 0"
+        if rule["lo"] is not None or rule["hi"] is not None:
+            return f"{what} in [{rule['lo']}, {rule['hi']}]"
+        return what
+    if kind == "vector":
+        return f"{rule['n']} numbers" + (" > 0" if rule["positive"] else "")
+    if kind == "choice":
+        return "one of " + " | ".join(choices(rule["enum"]))
+    if kind == "flag":
+        return "true | false"
+    if kind == "table":
+        return "table of NAME = number"
+    return "text"
+
+
+def _declared_comments(cls) -> dict[str, str]:
+    """Each field's comment as declared in its class's source: the comment on its line and
+    the comment-only lines under it, else the comment block right above it (the MRO's
+    first class that declares the field)."""
+    import inspect
+    import io
+    import tokenize
+
+    out: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not hasattr(klass, "__dataclass_fields__") or klass is object:
+            continue
+        try:
+            src, _ = inspect.getsourcelines(klass)
+        except (OSError, TypeError):
+            continue
+        comments = {}
+        for tok in tokenize.generate_tokens(io.StringIO("".join(src)).readline):
+            if tok.type == tokenize.COMMENT:
+                comments[tok.start[0] - 1] = (tok.start[1], tok.string.lstrip("#").strip())
+        names = set(vars(klass).get("__annotations__", {}))
+        for i, line in enumerate(src):
+            name = line.strip().split(":", 1)[0].strip()
+            if name not in names or ":" not in line or line.strip().startswith("#"):
+                continue
+            parts = []
+            if i in comments:
+                col, text = comments[i]
+                parts.append(text)
+                j = i + 1
+                while j < len(src) and src[j].strip().startswith("#") and j in comments and comments[j][0] == col:
+                    parts.append(comments[j][1])
+                    j += 1
+            else:
+                j = i - 1
+                while j >= 0 and src[j].strip().startswith("#"):
+                    parts.insert(0, comments[j][1])
+                    j -= 1
+            text = " ".join(p for p in parts if p)
+            if text or name not in out:    # a subclass that only redefaults keeps the note
+                out[name] = text
+    return out
+
+
+def explain(cls) -> list[tuple[str, str, str]]:
+    """(field, its rule in words, what it means as its declaration says) per field."""
+    notes = _declared_comments(cls)
+    return [(f.name, rule_text(f.metadata["rule"]) if "rule" in f.metadata else "", notes.get(f.name, ""))
+            for f in fields(cls)]

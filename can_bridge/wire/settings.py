@@ -82,13 +82,13 @@ class RxPath(StrEnum):
 class WireSettings(Settings):
     """How the controller talks to the arm (the [wire] section)."""
 
-    bus: str = text("virtual", nonempty="a bus spec such as virtual or socketcan:vcan0")
-    timing: TimingSetting = choice(TimingSetting.AUTO)
-    setpoint_timing: SetpointTiming = choice(SetpointTiming.IDEAL)
-    sensing: Sensing = choice(Sensing.ENCODERS)
-    estimator: EstimatorName = choice(EstimatorName.ALPHA_BETA)
-    bandwidth: float = number(40.0, positive=True)
-    start_plant: bool = flag(True)
+    bus: str = text("virtual", nonempty="a bus spec such as virtual or socketcan:vcan0")   # INTERFACE:CHANNEL[,k=v] (python-can), or virtual
+    timing: TimingSetting = choice(TimingSetting.AUTO)   # lockstep: SYNC when the plant has answered; realtime: on the clock; auto: lockstep with our plant
+    setpoint_timing: SetpointTiming = choice(SetpointTiming.IDEAL)   # when a setpoint acts: the period right after its SYNC (ideal) or one later (delayed, CST)
+    sensing: Sensing = choice(Sensing.ENCODERS)      # what the controller measures: 12-bit encoder counts, or the exact state
+    estimator: EstimatorName = choice(EstimatorName.ALPHA_BETA)   # the joint velocity from the counts
+    bandwidth: float = number(40.0, positive=True)   # Hz, the estimator's bandwidth
+    start_plant: bool = flag(True)                   # start the stand-in plant (false: --no-plant, talk to what answers)
     measure_timeout: float = number(0.1, positive=True)    # s per step, for the step's own frames
     heartbeat_ms: int = number(10, positive=True, integer=True)          # the master's heartbeat
     heartbeat_timeout_ms: int = number(100, positive=True, integer=True)  # the drives consume it
@@ -97,7 +97,7 @@ class WireSettings(Settings):
     # real time: the SYNC producer and the controller's receive path
     sync: SyncSource = choice(SyncSource.AUTO)
     sync_trim: float = number(0.0, nonneg=True)    # s off the kernel's SYNC interval (its timer re-arms late)
-    rx: RxPath = choice(RxPath.INLINE)
+    rx: RxPath = choice(RxPath.INLINE)               # how the loop receives its frames (inline: in the loop's own thread)
     sched: Scheduling = choice(Scheduling.DEFAULT)  # the loop's thread during a run ([plant] sched: the stand-in's)
     rcvbuf: int = number(1 << 20, positive=True, integer=True)   # bytes: the controller's hot sockets
     spin: float = number(2e-4, nonneg=True)        # s the loop's own SYNC producer spins before a
@@ -141,10 +141,10 @@ class WireSettings(Settings):
 class PlantSettings(Settings):
     """The stand-in hardware (the [plant] section): FMU, parameter overrides, encoder noise."""
 
-    fmu: str = text("")
-    params: dict = table(check_arm_overrides)
-    encoder_noise: float = number(0.0, nonneg=True)
-    seed: int = number(0, nonneg=True, integer=True)
+    fmu: str = text("")                              # the plant FMU's path ("": the bundled one, built on first use)
+    params: dict = table(check_arm_overrides)        # the true arm's parameter overrides of TRUE, NAME = value (SI)
+    encoder_noise: float = number(0.0, nonneg=True)   # counts, std of white noise on each encoder reading
+    seed: int = number(0, nonneg=True, integer=True)  # of the encoder noise
     reset: bool = flag(True)      # false: the bench refuses to reset the arm, as a robot
                                   # does (the controller homes it before every trial)
     answer_order: AnswerOrder = choice(AnswerOrder.ARBITRATION)   # of the answer to SYNC

@@ -1,5 +1,5 @@
-"""Reading session logs: summaries, plots in the style of the paper's Fig. 3, comparisons,
-and export of the CAN traffic through python-can's writers.
+"""Reading session logs: summaries and export of the CAN traffic through python-can's
+writers (the figures and comparisons: harness/log/plots.py).
 
 A log is read record by record in file order (mcap's StreamReader), not through its
 summary section, so a file cut at any byte (kill -9, power loss, full disk) gives every
@@ -556,7 +556,7 @@ def open_log(path: str | Path, columns: tuple | None = None, truth: bool = True)
             log.frame_counts["tx"] += tx
             log.frame_counts["rx"] += len(fr) - tx
             log.frame_counts["errors"] += int(np.count_nonzero(fr["flags"] & FLAG_ERROR))
-            ids, n = np.unique(fr["id"], return_counts=True)
+            ids, n = np.unique(fr["id"][(fr["flags"] & FLAG_ERROR) == 0], return_counts=True)
             for i, c in zip(ids.tolist(), n.tolist()):
                 by_id[i] = by_id.get(i, 0) + c
     if undecodable:
@@ -654,163 +654,78 @@ def print_summary(s: dict) -> None:
         print(f"event {kind}: {text}")
 
 
-# ---- plots ---------------------------------------------------------------------------------
+# ---- the session's task, for the figures (harness/log/plots.py) -----------------------------
 
-def _arm_problem(log: Log):
+def arm_problem(log: Log):
     import tomllib
     cfg = from_dict(tomllib.loads(log.config_toml()))
     return cfg, cfg.make_problem()
 
 
-def plot_session(log: Log, out_dir: str | Path) -> list[Path]:
-    """Fig. 3 style: cost per trial; x_E, y_E against the desired path; the three torques
-    with their bounds (trials in grey, the final one in black); step compute histogram."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    trials = [t for t in log.trials() if t["complete"]]
-    cut = f" (the file was cut short: {log.recovered})" if log.truncated else ""
-    if not trials:
-        raise UserError(f"{log.path}: no complete trial to plot{cut}")
-    if "config" not in log.metadata:
-        raise UserError(f"{log.path}: no session configuration in the log, nothing to plot{cut}")
-    cfg, prob = _arm_problem(log)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = []
-    truth = {k: rows["q"] for k, rows in log.truth.items()}
-    accepted = [t for t in trials if t["summary"].get("accepted")]
-    final = min(accepted or trials, key=lambda t: t["summary"]["cost"])
-    t_grid = np.arange(prob.N + 1) * prob.dt
-
-    fig, axes = plt.subplots(2, 3, figsize=(13, 7))
-    ax = axes[0, 0]
-    costs = [t["summary"]["cost"] for t in trials]
-    ax.semilogy([t["trial"] for t in trials], costs, "ko-", mfc="none")
-    rej = [t for t in trials if not t["summary"].get("accepted")]
-    ax.semilogy([t["trial"] for t in rej], [t["summary"]["cost"] for t in rej], "rx", label="rejected")
-    ax.set_xlabel("trial")
-    ax.set_ylabel("cost (measured)")
-    ax.set_title("(a) cost per trial")
-    ax.legend(fontsize=8)
-    for col, (i, lab) in enumerate(((0, "x_E [m]"), (1, "y_E [m]")), start=1):
-        ax = axes[0, col]
-        for t in trials:
-            q = np.array(truth[t["trial"]]) if t["trial"] in truth else t["X"][:, :3]
-            ee = prob.kinematics.ee(q)[:, i]
-            tt = t_grid[: len(ee)]
-            if t is final:
-                continue
-            ax.plot(tt, ee, color="0.7", lw=0.8)
-        q = np.array(truth[final["trial"]]) if final["trial"] in truth else final["X"][:, :3]
-        ax.plot(t_grid[: len(q)], prob.kinematics.ee(q)[:, i], "k", lw=2, label="final")
-        ax.plot(t_grid[:-1], prob.r_des[:, i], "k--", lw=1, label="desired")
-        ax.set_xlabel("t [s]")
-        ax.set_ylabel(lab)
-        ax.set_title(f"({'bc'[col - 1]}) end effector {lab[:3]}")
-        ax.legend(fontsize=8)
-    for i in range(3):
-        ax = axes[1, i]
-        for t in trials:
-            if t is not final:
-                ax.plot(t_grid[:-1], t["U"][:, i], color="0.7", lw=0.6)
-        ax.plot(t_grid[:-1], final["U"][:, i], "k", lw=1.5)
-        ax.axhline(prob.hi[i], color="k", ls=":", lw=1)
-        ax.axhline(prob.lo[i], color="k", ls=":", lw=1)
-        ax.set_xlabel("t [s]")
-        ax.set_ylabel(f"u{i + 1} [N m]")
-        ax.set_title(f"({'def'[i]}) motor torque {i + 1}")
-    fig.suptitle(f"{log.path.name}: {len(trials)} trials, final cost {final['summary']['cost']:.4g}"
-                 + (" (file cut short: the complete trials)" if log.truncated else ""))
-    fig.tight_layout()
-    p = out / "session.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
-
-    comp = np.concatenate([t["steps"]["compute_us"][~t["steps"]["final"].astype(bool)] for t in trials])
-    comp = comp[np.isfinite(comp)]
-    fig, ax = plt.subplots(figsize=(6, 4))
-    ax.hist(comp, bins=100, color="0.3")
-    ax.set_yscale("log")
-    ax.set_xlabel("policy compute per step [us]")
-    ax.set_ylabel("steps")
-    ax.set_title(f"p50 {np.median(comp):.1f} us, p99 {np.percentile(comp, 99):.1f} us, max {comp.max():.0f} us")
-    fig.tight_layout()
-    p = out / "compute_hist.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
-    return paths
+EXPORT_FORMATS = ("blf", "asc", "log", "mf4")
 
 
-def compare(paths: list[str], plot: str | None = None) -> list[dict]:
-    rows = []
-    finals = []
-    for p in paths:
-        log = open_log(p)
-        s = summarize(log)
-        rows.append({"file": p, "method": s["method"], "trials": len(s["trials"]),
-                     "first": s["first_cost"], "best": s["best_cost"],
-                     "best_true": min((r["cost_true"] for r in s["trials"] if r.get("accepted")
-                                       and r.get("cost_true") is not None), default=float("nan"))})
-        trials = [t for t in log.trials() if t["complete"]]
-        if trials and "config" in log.metadata:
-            finals.append((p, s["method"], min(trials, key=lambda t: t["summary"]["cost"]), log))
-    ref = next((r["best"] for r in rows if r["method"] == "ff"), None)
-    print(f"{'file':<40} {'method':>7} {'trials':>6} {'first':>10} {'best':>10} {'best (true)':>11}"
-          + ("  % of FF" if ref else ""))
-    for r in rows:
-        pct = f"  {r['best'] / ref * 100:7.2f}" if ref else ""
-        print(f"{Path(r['file']).name:<40} {r['method']:>7} {r['trials']:>6} {r['first']:10.5g} "
-              f"{r['best']:10.5g} {r['best_true']:11.5g}{pct}")
-    if plot and not finals:
-        raise UserError(f"--plot {plot}: no complete trial in {', '.join(map(str, paths))} to plot")
-    if plot and finals:
-        Path(plot).parent.mkdir(parents=True, exist_ok=True)   # a missing folder is made
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-        _, prob = _arm_problem(finals[0][3])
-        fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-        t = np.arange(prob.N + 1) * prob.dt
-        for p, meth, tr, _ in finals:
-            ee = prob.kinematics.ee(tr["X"][:, :3])
-            for i in range(2):
-                axes[i].plot(t, ee[:, i], label=f"{meth} ({Path(p).stem})")
-        for i in range(2):
-            axes[i].plot(t[:-1], prob.r_des[:, i], "k--", label="desired")
-            axes[i].set_xlabel("t [s]")
-            axes[i].set_ylabel("xy"[i] + "_E [m]")
-            axes[i].legend(fontsize=7)
-        fig.tight_layout()
-        fig.savefig(plot, dpi=110)
-        plt.close(fig)
-        print(f"wrote {plot}")
-    return rows
+def bus_channel(bus: str) -> str:
+    """The channel name of the bus a session ran on (its [wire] bus spec): `vcan0` of
+    `socketcan:vcan0`, `hil-oc` of `virtual:hil-oc`; the interface when it names none
+    (`virtual`, `config`)."""
+    interface, _, channel = bus.split(",")[0].partition(":")
+    return channel.strip() or interface.strip().lower() or "can0"
 
 
-def export(path: str, fmt: str, out: str | None = None) -> Path:
-    """The CAN traffic of a log as BLF, ASC or candump .log, through python-can's writers."""
+def export(path: str, fmt: str, out: str | None = None) -> tuple[Path, int]:
+    """The CAN traffic of a log as BLF, ASC, candump .log or MF4 (ASAM MDF 4 bus logging,
+    with the DBC attached), through python-can's writers; (file, frames written). The
+    candump file names the session's bus; the ASC header's date is the measurement's start."""
     import can
 
-    writers = {"blf": can.BLFWriter, "asc": can.ASCWriter, "log": can.CanutilsLogWriter}
-    if fmt not in writers:
-        raise UserError(f"--format {fmt!r}: expected one of blf, asc, log")
+    if fmt not in EXPORT_FORMATS:
+        raise UserError(f"--format {fmt!r}: expected one of {', '.join(EXPORT_FORMATS)}")
+    if fmt == "mf4":
+        import importlib.util
+        if importlib.util.find_spec("asammdf") is None:
+            raise UserError("--format mf4 needs asammdf (pip install -e '.[mf4]')")
     log = open_log(path)
-    if not sum(log.frames_by_id.values()):
+    if not sum(log.frames_by_id.values()) and not log.frame_counts["errors"]:
         raise UserError(f"{path}: no CAN frames in this log")
     dest = Path(out) if out else Path(path).with_suffix(f".{fmt}")
     dest.parent.mkdir(parents=True, exist_ok=True)   # a missing folder is made, not refused
-    writer = writers[fmt](str(dest))
+    channel = bus_channel(log.metadata.get("session", {}).get("bus", "can0"))
+    if fmt == "mf4":
+        dbc = Path(__file__).resolve().parents[2] / "can_bridge" / "arm.dbc"
+        writer = can.io.MF4Writer(str(dest), database=str(dbc))
+    else:
+        writer = {"blf": can.BLFWriter, "asc": can.ASCWriter, "log": can.CanutilsLogWriter}[fmt](str(dest))
+    n = 0
     try:
         for t, f in frame_dicts(log.frames()):
             writer.on_message_received(can.Message(
                 timestamp=t / 1e9, arbitration_id=f["id"], is_extended_id=f["extended"],
                 dlc=f["dlc"], data=bytes(f["data"]), is_error_frame=f["error"],
                 is_remote_frame=f.get("remote", False), is_rx=f["dir"] == "rx",
-                channel=0))
+                channel=channel if fmt == "log" else 0))
+            n += 1
     finally:
         writer.stop()
-    return dest
+    if fmt == "asc":
+        _asc_date_of_first_frame(dest)
+    return dest, n
+
+
+def _asc_date_of_first_frame(p: Path) -> None:
+    """python-can's ASCWriter dates the header (`date ...`) at the export and the trigger
+    block at the first frame: the header gets the first frame's date too (same format)."""
+    with open(p, "r+b") as fh:
+        head = fh.read(4096)
+        first = head.split(b"\n", 1)[0]
+        at = head.find(b"Begin Triggerblock ")
+        if not first.startswith(b"date ") or at < 0:
+            return
+        date = head[at + len(b"Begin Triggerblock "):].split(b"\n", 1)[0]
+        line = b"date " + date
+        if len(line) == len(first):          # the same format: rewritten in place
+            fh.seek(0)
+            fh.write(line)
+        else:
+            rest = p.read_bytes()[len(first):]
+            p.write_bytes(line + rest)

@@ -103,7 +103,8 @@ SCHEMAS: dict[str, dict] = {
                        "done": {"type": "boolean"}, "reason": {"type": "string"}},
     },
     "/model/params": {
-        "title": "hil_oc.ModelParams (the controller's learned model after a trial)",
+        "title": "hil_oc.ModelParams",
+        "description": "the controller's learned model after a trial",
         "type": "object",
         "properties": {"timestamp": TIME, "trial": {"type": "integer"},
                        "trials": {"type": "integer"}, "samples": {"type": "integer"},

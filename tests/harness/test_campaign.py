@@ -224,6 +224,8 @@ def test_the_shipped_example_is_valid(tmp_path):
     import harness
     camp = load_campaign(Path(harness.__file__).parent / "campaigns" / "robustness.toml", tmp_path)
     assert len(camp.points) == 60 and {p.config.method.name for p in camp.points} == {"hiloc", "fb", "rti"}
+    quick = load_campaign(Path(harness.__file__).parent / "campaigns" / "quick.toml", tmp_path)
+    assert len(quick.points) == 12 and {p.config.task.T for p in quick.points} == {1.0}
 
 
 @pytest.fixture
@@ -301,3 +303,34 @@ def test_checking_many_points_says_how_far_it_got(tmp_path, monkeypatch):
     assert len(camp.points) == 2500 and len({p.name for p in camp.points}) == 2500
     assert lines[0] == "campaign c: checking 2500 points ..." and lines[-1].startswith("campaign c: 2500 points checked in")
     assert lines[1].startswith("campaign c: checked 0/2500 points") and len(lines) == 2502
+
+
+@pytest.mark.parametrize("sig, rc", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_an_interrupted_campaign_reports_what_it_finished(tmp_path, sig, rc):
+    """Two points on the virtual bus finish; two on a rig no worker holds wait for ever (so the
+    test waits for a state, never for the clock). Ctrl-C or SIGTERM then: the finished points'
+    results.csv and report, one line saying so, exit 130 or 143."""
+    import signal
+    import threading
+    f = campaign_file(tmp_path, '[grid]\n"wire.bus" = ["virtual", "socketcan:vcan9"]\n'
+                                '"plant.params.m_ee" = [0.1, 0.2]\n')
+    p = subprocess.Popen(HIL + ["campaign", str(f), "--out", str(tmp_path / "out"), "--workers", "1",
+                                "--dashboard", "off", "--report", str(tmp_path / "rep")],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    timer = threading.Timer(240, p.kill)
+    timer.start()
+    err = []
+    for line in p.stderr:
+        err.append(line)
+        if "campaign c: 2/4 done" in line:
+            break
+    p.send_signal(getattr(signal, sig))
+    out, rest = p.communicate()
+    timer.cancel()
+    err += rest.splitlines(keepends=True)
+    assert p.returncode == rc, "".join(err)
+    assert any("campaign c: interrupted: 2 of 4 points finished" in x for x in err), err
+    assert "Traceback" not in "".join(err)
+    with open(tmp_path / "out" / "c" / "results.csv") as fh:
+        assert len(list(csv.DictReader(fh))) == 2
+    assert list((tmp_path / "rep").glob("*.png")) and "wrote " in out

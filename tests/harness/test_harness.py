@@ -132,9 +132,9 @@ def test_sigint_mid_trial_leaves_a_readable_log_and_zero_torque(tmp_path):
     assert (tmp_path / "plots" / "session.png").stat().st_size > 10000
     n_frames = len(log.topic("/can/frame"))
     for fmt, reader in (("blf", can.BLFReader), ("asc", can.ASCReader), ("log", can.CanutilsLogReader)):
-        dest = export(str(tmp_path / "sig.mcap"), fmt)
+        dest, n = export(str(tmp_path / "sig.mcap"), fmt)
         frames = list(reader(str(dest)))
-        assert len(frames) == n_frames, fmt
+        assert len(frames) == n_frames == n, fmt
     first = min(log.topic("/can/frame"), key=lambda tm: tm[0])[1]
     blf = list(can.BLFReader(str(tmp_path / "sig.blf")))
     assert blf[0].arbitration_id == first["id"] and list(blf[0].data) == first["data"]
@@ -222,3 +222,21 @@ def test_bench_session_reports_every_figure_from_one_run(tmp_path, capsys):
     assert 0 < r["encode_per_trial_s"]["p50"] < r["session_wall_s"]
     assert r["analyze_s"] > 0 and r["analyze_peak_mb"] > 10      # a Python process at least
     assert r["sim_s_per_wall_s"] == pytest.approx(2 * 0.2 / r["session_wall_s"])
+
+
+def test_config_show_explain_says_what_every_field_is():
+    """--explain is the same TOML (it parses to the same configuration) with a comment per
+    field: its rule, its default when set otherwise, and the meaning its declaration gives."""
+    import tomllib
+    from harness.config import SECTIONS, from_dict
+    from plants.fields import explain
+    r = subprocess.run(HIL + ["config", "show", "--explain", "--set", "task.T=1.0"], cwd=ROOT,
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert from_dict(tomllib.loads(r.stdout)) == Config().with_overrides(task={"T": 1.0})
+    lines = [x for x in r.stdout.splitlines() if " = " in x]
+    assert len(lines) == sum(len(explain(c)) for c in SECTIONS.values())
+    assert all(" # " in x for x in lines)
+    assert "T = 1.0" in r.stdout and "# number > 0, default 4.0: s, a trial's duration" in r.stdout
+    undocumented = [(s, n) for s, c in SECTIONS.items() for n, _, note in explain(c) if not note]
+    assert undocumented == []

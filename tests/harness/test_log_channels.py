@@ -165,3 +165,12 @@ def test_fixed_layouts_are_what_protobuf_writes_for_every_field_present():
         m = cls(**{k: (v[i].tolist() if np.ndim(v[i]) else v[i].item()) for k, v in cols.items()})
         assert m.SerializeToString(deterministic=True) == data
     assert layout("ControllerStep")[0].itemsize == len(data)
+
+
+def test_schema_names_are_names():
+    """A schema's name (its JSON Schema title, the protobuf message's full name) is an
+    identifier: hil_oc.Name, no words after it (a description goes in `description`)."""
+    import re
+    from harness.log.writer import SCHEMAS
+    for topic, schema in SCHEMAS.items():
+        assert re.fullmatch(r"hil_oc\.[A-Z][A-Za-z]+", schema["title"]), (topic, schema["title"])

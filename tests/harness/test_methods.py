@@ -81,3 +81,24 @@ def test_without_the_package_the_name_is_refused(tmp_path):
                        env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True)
     assert r.returncode != 0 and "Traceback" not in r.stderr
     assert "method.name: expected one of hiloc, ff, fb, rti, got 'toy'" in r.stderr
+
+
+def test_algorithm1_says_how_far_it_got_and_a_budget_that_does_not_apply_is_a_warning(tmp_path, capsys,
+                                                                                        monkeypatch):
+    """Algorithm 1 on the model was half a minute of silence (minutes at T = 4 s): a line every
+    PROGRESS_S (0 here: every iteration, so the test never waits on the clock); and --trials
+    for a one-trial method was silently ignored."""
+    import subprocess
+    import sys
+    from harness import methods
+    from harness.config import Config
+    monkeypatch.setattr(methods, "PROGRESS_S", 0.0)
+    cfg = Config().with_overrides(task={"T": 0.05}, method={"name": "fb"})
+    methods.alg1_cached(cfg, cfg.make_problem(), cfg.make_model(), tmp_path / "cache")
+    lines = [x for x in capsys.readouterr().err.splitlines() if x.startswith("Algorithm 1: iteration ")]
+    assert lines and lines[0].startswith("Algorithm 1: iteration 1 of at most"), lines
+    r = subprocess.run([sys.executable, "-m", "harness.cli", "run", "--method", "fb", "--set", "task.T=0.05",
+                        "--trials", "3", "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "hil: warning: --trials 3: fb runs one trial (it does not learn between trials)" in r.stderr
+    assert [e.name for e in methods.BUILTIN if e.one_trial] == ["ff", "fb", "rti"]

@@ -99,6 +99,14 @@ def test_the_run_reports_junit_and_json_and_fails_on_a_failed_expectation(suite_
     props = {p.get("name"): p.get("value") for p in suites["aborts"].find("properties")}
     assert props["log"].endswith("aborts.mcap") and "rogue torque" in props["session"]
     assert suites["aborts"].find("system-out").text
+    # real times: each case the time its verdict took, each suite its session's wall time and
+    # its own start (the second began after the first ended)
+    for suite in suites.values():
+        assert float(suite.get("time")) > 0.05
+        assert all(float(c.get("time")) > 0 for c in suite.findall("testcase"))
+    import datetime as dt
+    t0, t1 = (dt.datetime.fromisoformat(suites[n].get("timestamp")) for n in ("aborts", "completes"))
+    assert (t1 - t0).total_seconds() >= float(suites["aborts"].get("time")) - 1
     data = json.loads((tmp / "r" / "r.json").read_text())
     assert (data["passed"], data["failed"], data["errors"]) == (4, 1, 0)
     assert data["scenarios"][0]["faults"] == ["rogue:drive2,trials=1,steps=30,torque=0.3"]
@@ -197,6 +205,9 @@ def test_a_verdict_that_cannot_be_computed_is_an_error(suite_run):
     ("[[expect]]\nkind = 'completes'\n[output]\ndir = 'x'\n", "[output]: set by the runner"),
     ("[[expect]]\nkind = 'completes'\n[[faults]]\nkind = 'drop'\n", "faults[0] (drop): a target is needed"),
     ("[[expect]]\nkind = 'completes'\n[task]\nT = -1\n", "config task.T"),
+    ("[[faults]]\nkind = 'drop'\ntarget = 'rpdo'\n[[expect]]\nkind = 'injected'\nfault = 7\n",
+     "expect[0] (injected) fault = 7: the scenario has faults 0..0"),
+    ("[[expect]]\nkind = 'safe_state'\nfault = 0\n", "expect[0] (safe_state) fault = 0: the scenario has no [[faults]]"),
 ])
 def test_a_bad_scenario_is_one_line_naming_it(tmp_path, text, message):
     import tomllib
@@ -226,3 +237,12 @@ def test_list_shows_faults_and_expectations(capsys):
     assert main(["test", "--list", "-k", "payload"]) == 0
     out = capsys.readouterr().out
     assert "fault  param:plant,trials=6-,name=m_ee,scale=1.2" in out and "expect recovers" in out
+
+
+def test_the_console_table_keeps_whole_names():
+    from harness.testing import ScenarioResult, Scenario, table
+    from harness.verdicts import PASS, Verdict
+    e = parse_expectation({"kind": "aborted", "trial": 12, "reason": "no complete answer within the deadline"}, 0, "t")
+    sc = Scenario("a-scenario-with-a-long-name", "", None, None, [e])
+    text = table([ScenarioResult(sc, None, 1.0, "finished", verdicts=[Verdict(e, PASS, "ok")])], 1.0)
+    assert len(e.label) > 44 and e.label in text
