@@ -20,7 +20,8 @@ from harness.log.analyze import (EXPORT_FORMATS, SUMMARY_COLUMNS, damage_line, e
                                   summarize)
 from harness.log.plots import compare, plot_session
 from harness.methods import entry as method_entry
-from harness.outputs import file_errors, report_stream, write_json
+from harness.log.viewer import layout_json
+from harness.outputs import file_errors, output_file, report_stream, write_json
 from harness.replay import register as register_replay
 from harness.session import Session
 from harness.testing import register as register_testing
@@ -53,6 +54,8 @@ def register(sub) -> None:
     run.add_argument("--name", help="file name stem (default: date-time-method)")
     run.add_argument("--resume", metavar="LOG.mcap", help="continue the session in this log")
     run.add_argument("--overwrite", action="store_true", help="replace an existing log of the same --name")
+    run.add_argument("--live", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+                     help="stream the session to Foxglove over WebSocket on 127.0.0.1:PORT (default 8765; 0: any)")
     run.add_argument("--fault", action="append", metavar="SPEC",
                      help="inject a fault: kind:target,key=value,... e.g. drop:rpdo1,p=0.01,trials=1- "
                           "(repeatable; kinds and keys: docs/testing.md)")
@@ -80,6 +83,8 @@ def register(sub) -> None:
     an.add_argument("log", help="session .mcap file")
     an.add_argument("--plot", metavar="DIR", help="write Fig. 3 style PNGs and a compute-time histogram")
     an.add_argument("--json", metavar="FILE", help="write the summary as JSON (- for stdout)")
+    an.add_argument("--foxglove-layout", metavar="PATH",
+                    help="write the Foxglove layout for this log (the 3D arm, cost, torques, errors, faults)")
     an.set_defaults(func=_analyze)
 
     cmp_ = sub.add_parser("compare", help="a cost table (and overlay plot) of several session logs")
@@ -169,7 +174,7 @@ def _run(args):
         if args.trials is not None and args.trials != 1 and method_entry(cfg.method.name).one_trial:
             print(f"hil: warning: --trials {args.trials}: {cfg.method.name} runs one trial (it does not "
                   "learn between trials); the budget does not apply", file=sys.stderr, flush=True)
-        session = Session(cfg, overwrite=args.overwrite)
+        session = Session(cfg, overwrite=args.overwrite, live=args.live)
     res = session.run()
     print(f"{'interrupted' if res.interrupted else 'finished'}: {len(res.outcomes)} trials, "
           f"{sum(o.accepted for o in res.outcomes)} accepted, best cost {res.best_cost:.6g}"
@@ -216,6 +221,13 @@ def _analyze(args):
         if args.plot:
             for p in plot_session(log, args.plot):
                 print(f"wrote {p}")
+        if args.foxglove_layout:
+            if "/arm/transforms" not in log.encodings:
+                raise UserError(f"{args.log}: written before the 3D arm was logged (no /arm/transforms): "
+                                "the layout would show no arm")
+            dest = output_file(args.foxglove_layout)
+            dest.write_text(layout_json() + "\n")
+            print(f"wrote {dest} (Foxglove: Layouts, Import from file; then open {args.log})")
     if s["damaged"]:        # what was read is reported; the damage is an error
         print(damage_line(s), file=sys.stderr)
         return 1

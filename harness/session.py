@@ -38,6 +38,7 @@ from harness.config import Config, from_dict
 from harness.homing import prepare_start, start_check
 from harness.log.analyze import open_log
 from harness.log.channels import TOPICS, message_trial
+from harness.log.viewer import PROTO as VIEWER_PROTO, geometry as viewer_geometry
 from harness.log.writer import LogExists, McapLog, exists_message, stamp
 from harness.methods import build_method, entry as method_entry
 from harness.trial import FrameBuffer, run_trial
@@ -105,6 +106,7 @@ class Session:
     resumed_from: Path | None = None
     old_log: object = None
     overwrite: bool = False                      # replace an existing log of the same name
+    live: int | None = None                      # a Foxglove WebSocket server on this port (0: any)
 
     @classmethod
     def resume(cls, log_path: str | Path, out=say, max_trials: int | None = None) -> "Session":
@@ -199,7 +201,8 @@ class Session:
                     "started": time.strftime("%Y-%m-%dT%H:%M:%S"), **self._inputs}
             while True:
                 try:
-                    log = McapLog(path, cfg.to_toml(), meta, md, replace=self.overwrite)
+                    log = McapLog(path, cfg.to_toml(), meta, md, replace=self.overwrite,
+                                  viewer=_viewer_geometry(cfg, problem), live=self.live)
                     break
                 except LogExists:
                     if self.path or cfg.output.name:
@@ -220,6 +223,8 @@ class Session:
                 log.put("/session/event", now, {"timestamp": stamp(now), "kind": "resume",
                                                 "text": f"replayed {len(self.replay)} trials from {self.resumed_from}"})
                 log.flush()
+            if log.live_port is not None:
+                self.out(f"live: ws://127.0.0.1:{log.live_port} (Foxglove: Open connection, Foxglove WebSocket)")
             self.out(f"session {path} ({cfg.method.name}, {cfg.wire.bus}, {cfg.wire.effective_timing}, "
                      f"{problem.N} steps of {problem.dt * 1e3:g} ms)")
             while not method.done:
@@ -399,9 +404,21 @@ class Session:
             self._report = None
 
 
+def _viewer_geometry(cfg, problem) -> dict:
+    """The arm as a 3D viewer draws it: the model's link lengths (what the controller
+    measures with), the true arm's on the bench (ground truth is logged), the desired path."""
+    from plants.params import TRUE
+    m = cfg.model.arm_params()
+    t = TRUE.with_values(**cfg.plant.params) if cfg.wire.start_plant else None
+    return viewer_geometry((m.l1, m.l2, m.l3), None if t is None else (t.l1, t.l2, t.l3),
+                           problem.r_des, problem.dt)
+
+
 def _trial_of(topic: str, raw: bytes):
     if topic in TOPICS:
         return message_trial(TOPICS[topic], raw)
+    if topic in VIEWER_PROTO:     # foxglove's messages carry no trial: the viewer's, not copied
+        return None
     return json.loads(raw).get("trial")
 
 

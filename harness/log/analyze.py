@@ -28,6 +28,7 @@ from mcap.opcode import Opcode
 from harness.config import from_dict
 from harness.log.channels import (FLAG_ERROR, FLAG_TX, FRAME_DTYPE, TOPICS as BINARY, decode_fixed,
                                   decode_frames, frame_dicts)
+from harness.log.viewer import PROTO as VIEWER_PROTO
 from plants.errors import UserError
 
 
@@ -52,6 +53,7 @@ class Log:
     truncated: bool = False                          # the file does not end with a whole MCAP footer
     recovered: str = ""                              # what was read, and where and why it stopped
     schemas: dict = field(default_factory=dict)      # topic -> schema data (protobuf: FileDescriptorSet)
+    encodings: dict = field(default_factory=dict)    # topic -> message encoding (json, protobuf)
     damaged_attachments: list = field(default_factory=list)   # names whose CRC does not match
     damaged: list = field(default_factory=list)      # records skipped: offset, bytes, why (see _stream)
 
@@ -408,6 +410,7 @@ def _stream(p: Path, log: Log, topics: set | None = None):
             elif isinstance(r, Channel):
                 new_topics[r.id] = r.topic
                 log.schemas[r.topic] = schemas.get(r.schema_id, b"")
+                log.encodings[r.topic] = r.message_encoding
             elif isinstance(r, (ChunkMessage, Message)):
                 topic = new_topics.get(r.channel_id) or channel_topic(r.channel_id)
                 if topic is None:
@@ -531,7 +534,10 @@ def open_log(path: str | Path, columns: tuple | None = None, truth: bool = True)
     by_id: dict[int, int] = {}
     undecodable: list = []
     for batch in _stream(p, log):
-        json_part = [(topic, t, d) for topic, t, d in batch if topic not in BINARY]
+        # JSON channels decoded; the others (protobuf: ours in bulk below, foxglove's for
+        # viewers, harness/log/viewer.py) stay in the file (raw_records)
+        json_part = [(topic, t, d) for topic, t, d in batch if topic not in BINARY and topic not in VIEWER_PROTO
+                     and log.encodings.get(topic, "json") == "json"]
         try:
             decoded = _decode_json([d for _, _, d in json_part], [topic for topic, _, _ in json_part])
             for kind, dest, cols in ((STEP_TOPIC, steps, columns), (TRUTH_TOPIC, truth, None)):

@@ -135,6 +135,8 @@ def plot_session(log, out_dir: str | Path) -> list[Path]:
     paths.append(out / "compute_hist.png")
     fig.savefig(paths[-1], dpi=110)
     plt.close(fig)
+    if "/arm/transforms" in log.encodings:
+        paths.append(plot_arm(log, out))
     return paths
 
 
@@ -199,3 +201,64 @@ def _compare_plot(bests, plot: str) -> None:
     fig.suptitle(f"{len(bests)} sessions compared")
     fig.savefig(plot, dpi=110)
     plt.close(fig)
+
+
+def plot_arm(log, out_dir: str | Path) -> Path:
+    """arm.png: the arm as the log's Foxglove channels draw it (harness/log/viewer.py),
+    rendered here from those messages alone: the links at a few instants of the best
+    accepted trial (composed from /arm/transforms), the true arm ghosted, the desired and
+    the best path from /arm/scene. What Foxglove's 3D panel shows, for a README."""
+    from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    plt = _pyplot()
+    poses = {"/arm/transforms": {}, "/arm/true/transforms": {}}
+    lines = {}
+    for topic, t, raw in log.raw_records():
+        if topic in poses:
+            poses[topic][t] = FrameTransforms.FromString(raw)
+        elif topic == "/arm/scene":
+            for e in SceneUpdate.FromString(raw).entities:
+                for ln in e.lines:
+                    lines[e.id] = np.array([[p.x, p.y] for p in ln.points])
+    if not poses["/arm/transforms"]:
+        raise UserError(f"{log.path}: no /arm/transforms (a log from before the 3D arm was logged)")
+    trials = [t for t in log.trials() if t["complete"]]
+    acc = [t for t in trials if t["summary"].get("accepted")] or trials
+    best = min(acc, key=lambda t: t["summary"]["cost"]) if acc else None
+    times = sorted(poses["/arm/transforms"])
+    if best is not None and len(best["steps"]):
+        lo, hi = best["steps"]["_log_time"].min(), best["steps"]["_log_time"].max()
+        times = [t for t in times if lo <= t <= hi] or times
+    fig, ax = plt.subplots(figsize=(6.5, 6), layout="constrained")
+    picks = [times[i] for i in np.linspace(0, len(times) - 1, 6).round().astype(int)]
+    cmap = plt.get_cmap(RAMP)
+    for n, t in enumerate(picks):
+        for topic, style in (("/arm/true/transforms", dict(color="0.6", alpha=0.5, lw=7)),
+                             ("/arm/transforms", dict(color=cmap(n / max(len(picks) - 1, 1)), lw=3))):
+            msg = poses[topic].get(t)
+            if msg is None:
+                continue
+            pos, ang, pts = np.zeros(2), 0.0, [np.zeros(2)]
+            for tf in msg.transforms:
+                pos = pos + np.array([np.cos(ang), np.sin(ang)]) * tf.translation.x
+                ang += 2 * np.arctan2(tf.rotation.z, tf.rotation.w)
+                pts.append(pos)
+            pts = np.array(pts)
+            ax.plot(pts[:, 0], pts[:, 1], "-o", ms=3, solid_capstyle="round", **style)
+    if "desired path" in lines:
+        ax.plot(*lines["desired path"].T, "--", color="tab:red", lw=1.5, label="desired path")
+    if "best trial path" in lines:
+        ax.plot(*lines["best trial path"].T, color="k", lw=1.2, label="best accepted trial's path")
+    ax.plot([], [], color=cmap(0.5), lw=3, label="the arm (measured), 6 instants of the best trial")
+    if poses["/arm/true/transforms"]:
+        ax.plot([], [], color="0.6", alpha=0.5, lw=7, label="the true arm (ground truth)")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend(fontsize=8, loc="lower left")
+    ax.set_title(f"{log.path.name}: the arm from its Foxglove channels\n(rendered by hil analyze --plot; "
+                 "Foxglove's 3D panel draws the same messages)", fontsize=9)
+    path = Path(out_dir) / "arm.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -224,12 +224,14 @@ class McapLog:
     later, so the encoding overlaps the next offline sweep; `close()`."""
 
     def __init__(self, path: str | Path, config_toml: str = "", session: dict | None = None,
-                 model_description: bytes | None = None, replace: bool = False):
+                 model_description: bytes | None = None, replace: bool = False,
+                 viewer: dict | None = None, live: int | None = None):
         self.path = Path(path)
         self.error: BaseException | None = None
         self.encode_s: list[float] = []   # per trial: encoding and writing its messages [s]
         self._closed = False
         self._pending = 0                 # flushes asked for and not yet answered
+        self._live_port = None
         self._lock = threading.Lock()     # one sender at a time on the pipe
         if not callable(getattr(Writer, "flush", None)):
             raise UserError("harness needs mcap >= 1.6 (Writer.flush); "
@@ -244,9 +246,10 @@ class McapLog:
                 start_new_session=True)
             self._out, self._in = self._proc.stdin, self._proc.stdout
             self._send(("start", list(sys.path), str(self.path), config_toml, session or {},
-                        model_description))
+                        model_description, viewer, live))
             self._answer()            # the metadata and attachments are on disk (or the error)
             self._raise()
+            self.live_port = self._live_port
         except BaseException:
             self._release(unlink=self._empty())   # a writer that never wrote leaves no file
             raise
@@ -350,10 +353,12 @@ class McapLog:
     def _answer(self) -> None:
         """One answer of the writer: ("ok", encode times) or ("error", text)."""
         try:
-            kind, value = pickle.load(self._in)
+            kind, value, *extra = pickle.load(self._in)
         except (EOFError, OSError, pickle.UnpicklingError):
             self._gone()
             return
+        if extra:       # the start's answer: what the writer process opened
+            self._live_port = extra[0].get("live_port")
         if kind == "error":
             if self.error is None:
                 self.error = UserError(value)
@@ -392,9 +397,9 @@ def writer_main(start: tuple) -> None:
         except OSError:
             pass      # the session is gone; the file is still finished
 
-    _, _, path, config_toml, session, model_description = start
+    _, _, path, config_toml, session, model_description, viewer, live = start
     w = _Writer(Path(path))
-    answer(w.start(config_toml, session, model_description))
+    answer(w.start(config_toml, session, model_description, viewer, live))
     while True:
         try:
             item = pickle.load(inp)
@@ -419,6 +424,8 @@ class _Writer:
         self._seq = 0
         self._fh = None
         self._w = None
+        self._viewer = self._live = None
+        self.live_port = None
 
     def _fail(self, exc: BaseException) -> None:
         if self.error is None:
@@ -432,7 +439,7 @@ class _Writer:
         out, self.encode_s = self.encode_s, []
         return ("ok", out)
 
-    def start(self, config_toml: str, session: dict, model_description):
+    def start(self, config_toml: str, session: dict, model_description, viewer=None, live=None):
         try:
             self._fh = open(self.path, "wb")
             self._w = Writer(self._fh, compression=CompressionType.ZSTD, chunk_size=CHUNK_SIZE)
@@ -458,6 +465,8 @@ class _Writer:
             for topic, schema in SCHEMAS.items():
                 sid = self._w.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
                 self._channels[topic] = self._w.register_channel(topic, "json", sid)
+            if viewer is not None:   # the arm for Foxglove's 3D panel (harness/log/viewer.py)
+                self._start_viewer(viewer, live, now)
             # the channel table again, outside any chunk: a reader still knows the topics
             # when the first chunk (which defines them) is damaged
             self._w.add_metadata("channels", {str(cid): topic for topic, cid in self._channels.items()})
@@ -465,7 +474,41 @@ class _Writer:
             _fsync_dir(self.path.parent)   # the new file's directory entry, for power loss
         except BaseException as exc:  # noqa: BLE001 - reported to the session
             self._fail(exc)
-        return self.answer()
+        return (*self.answer(), {"live_port": self.live_port})
+
+    def _start_viewer(self, geom: dict, live, now: int) -> None:
+        from harness.log import viewer
+        self._w.add_attachment(now, now, "arm.urdf", "application/xml", viewer.urdf(geom["lengths"]).encode())
+        schemas = {}
+        for topic, name in viewer.PROTO.items():
+            if topic.startswith("/arm/true/") and geom["true_lengths"] is None:
+                continue
+            data = viewer.descriptor_set(name)
+            sid = self._w.register_schema(name, "protobuf", data)
+            self._channels[topic] = self._w.register_channel(topic, "protobuf", sid)
+            schemas[topic] = ("protobuf", name, data)
+        for topic, schema in viewer.SCHEMAS.items():
+            data = json.dumps(schema).encode()
+            sid = self._w.register_schema(schema["title"], "jsonschema", data)
+            self._channels[topic] = self._w.register_channel(topic, "json", sid)
+            schemas[topic] = ("jsonschema", schema["title"], data)
+        for topic in ("/trial/summary", "/session/event", "/fault/injected", "/controller/step"):
+            if topic in SCHEMAS:
+                data = json.dumps(SCHEMAS[topic]).encode()
+                schemas[topic] = ("jsonschema", SCHEMAS[topic]["title"], data)
+            else:
+                schemas[topic] = ("protobuf", f"{PACKAGE}.{BINARY_TOPICS[topic]}", file_descriptor_set())
+        self._viewer = viewer.Viewer(geom)
+        if live is not None:
+            self._live = viewer.Live(live, schemas)
+            self.live_port = self._live.port
+        self._emit(self._viewer.start(now))
+
+    def _emit(self, msgs: list, also_live: list = ()) -> None:
+        for topic, t_ns, data in msgs:
+            self._add(topic, t_ns, data)
+        if self._live is not None and (msgs or also_live):
+            self._live.send(sorted([*also_live, *msgs], key=lambda m: m[1]))   # played in time order
 
     def _sync(self):
         self._w.flush()            # public (mcap >= 1.6): finish the open chunk, flush the stream
@@ -473,7 +516,11 @@ class _Writer:
 
     def _write(self, topic, t_ns, message):
         msg = {k: v for k, v in _clean(message).items() if v is not None}   # see DRAFT
-        self._add(topic, t_ns, json.dumps(msg, separators=(",", ":")).encode())
+        data = json.dumps(msg, separators=(",", ":")).encode()
+        self._add(topic, t_ns, data)
+        if self._viewer is not None:
+            self._emit(self._viewer.summary(t_ns, msg) if topic == "/trial/summary" else [],
+                       [(topic, t_ns, data)])
 
     def _add(self, topic, t_ns, data: bytes):
         self._w.add_message(self._channels[topic], t_ns, data, t_ns, self._seq)
@@ -492,8 +539,16 @@ class _Writer:
                 self._add(*item[1:])
             elif kind == "trial":
                 t = time.perf_counter()
+                steps = []
                 for topic, t_ns, data in trial_messages(item[1]):
                     self._add(topic, t_ns, data)
+                    if topic == "/controller/step" and self._live is not None:
+                        steps.append((topic, t_ns, data))
+                if self._viewer is not None:
+                    times = step_times(item[1])
+                    if self._live is not None:   # live: the scene again first, for late viewers
+                        steps = self._viewer.scene_now(int(times[0])) + steps
+                    self._emit(self._viewer.trial(item[1], times), steps)
                 self.encode_s.append(time.perf_counter() - t)
             elif kind == "frames":
                 for t_ns, data in encode_frames(item[1], item[2]):
@@ -506,6 +561,9 @@ class _Writer:
             self._fail(exc)
 
     def finish(self) -> None:
+        if self._live is not None:     # what is queued plays out (a few seconds at most)
+            self._live.stop(drain_s=10.0)
+            self._live = None
         try:
             if self.error is None and self._w is not None:
                 self._w.finish()
@@ -521,6 +579,18 @@ class _Writer:
                     self._fail(exc)
 
 
+def step_times(b: dict) -> np.ndarray:
+    """Each step's log time [ns]: when its answer was complete, else when its SYNC left (a
+    missed step has no answer time); never earlier than the step before, so the channel
+    stays ordered."""
+    t0_ns, t0p = b["t0_ns"], b["t0_perf"]
+    t_meas = np.asarray(b["t_meas"], float)
+    t_sync = np.asarray(b.get("t_sync", t_meas), float)
+    t_step = np.where(np.isfinite(t_meas), t_meas, t_sync)
+    t_step = np.where(np.isfinite(t_step), t_step, t0p)
+    return t0_ns + ((np.maximum.accumulate(t_step) - t0p) * 1e9).astype(np.int64)
+
+
 def trial_messages(b: dict):
     """(topic, log time, encoded message) of one trial from its arrays: frame batches, steps,
     truth (in time order per topic).
@@ -530,18 +600,8 @@ def trial_messages(b: dict):
     (N, 3) or None, compute (N,), slack (N,), policy (N,) or None, miss (N,), t_meas (N+1,),
     t_sync (N+1,), enc_raw (N+1, 3), enc_valid (N+1, 3), truth (dict q, qd, x_E, y_E) or None.
     """
-    trial, t0_ns, t0p = b["trial"], b["t0_ns"], b["t0_perf"]
-
-    def ns(tp):
-        return t0_ns + ((np.asarray(tp, float) - t0p) * 1e9).astype(np.int64)
-
-    # a step's time: when its answer was complete, else when its SYNC left (a missed step
-    # has no answer time); never earlier than the step before, so the channel stays ordered
-    t_meas = np.asarray(b["t_meas"], float)
-    t_sync = np.asarray(b.get("t_sync", t_meas), float)
-    t_step = np.where(np.isfinite(t_meas), t_meas, t_sync)
-    t_step = np.where(np.isfinite(t_step), t_step, t0p)
-    t_step = ns(np.maximum.accumulate(t_step))
+    trial = b["trial"]
+    t_step = step_times(b)
 
     for t, data in encode_frames(trial, b["frames"]):
         yield "/can/frames", t, data

@@ -82,16 +82,23 @@ def test_setup_resets_heartbeats_and_odd_frames_are_in_the_log(tmp_path, virtual
 def test_every_message_validates_one_clock_per_log_and_per_trial_counters(tmp_path, virtual_bus):
     res = Session(short(tmp_path, virtual_bus, "schema"), out=lambda *_: None).run()
     log = open_log(res.path)
-    validators = {t: jsonschema.Draft202012Validator(s) for t, s in SCHEMAS.items()}
-    n = 0
+    from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    from harness.log import viewer
+    validators = {t: jsonschema.Draft202012Validator(s) for t, s in {**SCHEMAS, **viewer.SCHEMAS}.items()}
+    # the viewer's channels: foxglove's own message classes (foxglove-schemas-protobuf)
+    foxglove = {"/arm/transforms": FrameTransforms, "/arm/true/transforms": FrameTransforms,
+                "/arm/scene": SceneUpdate}
+    n, seen = 0, set()
     for topic, t_ns, raw in log.raw_records():
-        if topic in TOPICS:      # protobuf: the library decodes it, nothing left unknown
-            m = message_class(TOPICS[topic]).FromString(raw)
+        if topic in TOPICS or topic in foxglove:   # protobuf: decoded, nothing left unknown
+            m = (foxglove.get(topic) or message_class(TOPICS[topic])).FromString(raw)
             assert len(UnknownFieldSet(m)) == 0
         else:
             validators[topic].validate(json.loads(raw))
         n += 1
-    assert n > 1000
+        seen.add(topic)
+    assert n > 1000 and set(foxglove) | set(viewer.SCHEMAS) <= seen
     for topic, msgs in log.messages.items():
         times = [t for t, _ in msgs]
         assert times == sorted(times), topic

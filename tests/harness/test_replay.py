@@ -14,6 +14,9 @@ from harness.cli import main
 from harness.config import Config
 from harness.replay import ScaledPolicy, replay, play_onto
 from harness.session import Session
+from harness.log.viewer import PROTO, SCHEMAS as VIEWER_SCHEMAS
+
+VIEWER_TOPICS = set(PROTO) | set(VIEWER_SCHEMAS)
 
 UNIT = codec.TORQUE_UNIT
 
@@ -80,6 +83,8 @@ def test_changed_inputs_diverge_where_they_were_changed(logs, tmp_path):
                         data = codec.encode_encoder(codec.ssi_word((e.angle + 100) % 4096), e.counter)
                         frames[i] = f[:6] + (data,) + f[7:]
                 [(t, raw)] = encode_frames(2, frames)
+        if topic in VIEWER_TOPICS:      # the copy is written without the 3D viewer's channels
+            continue
         out.put_raw(topic, t, raw)
     out.close()
     r = replay(tmp_path / "moved.mcap", 2)

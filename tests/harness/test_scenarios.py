@@ -11,6 +11,9 @@ from harness.log.channels import decode_frames, encode_frames, frame_tuples, mes
 from harness.cli import main
 from harness.testing import SUITE, collect, load_scenario, scenario_from_dict
 from harness.verdicts import ERROR, FAIL, PASS, EXPECTATIONS, judge, parse_expectation
+from harness.log.viewer import PROTO, SCHEMAS as VIEWER_SCHEMAS
+
+VIEWER_TOPICS = set(PROTO) | set(VIEWER_SCHEMAS)
 from plants.errors import UserError
 
 ABORTS = """
@@ -185,6 +188,8 @@ def test_a_log_missing_frames_fails_all_frames_logged(suite_run, tmp_path):
                 [(t, raw)] = encode_frames(0, frames[1:]) or [(t, None)]
                 if raw is None:
                     continue
+        if topic in VIEWER_TOPICS:      # the copy is written without the 3D viewer's channels
+            continue
         out.put_raw(topic, t, raw)
     out.close()
     v = verdict(tmp_path / "holes.mcap", "all_frames_logged")
