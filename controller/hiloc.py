@@ -48,6 +48,7 @@ import math
 import numpy as np
 from scipy.linalg import lapack
 
+from controller import sweep_kernel
 from controller.boxqp import BoxQP, make_pd
 from controller.learning import default_learner
 from controller.method import Hessian, TrialOutcome
@@ -136,9 +137,77 @@ def regularised(H: np.ndarray, luu: np.ndarray, mu: float, h_floor: float) -> np
     return floor_eigenvalues(H, h_floor) if h_floor > 0 else H
 
 
+BOUND_TOL = 1e-9      # of the box's width: a QP solution this close to a bound is on it
+
+
+def _sweep_python(L, lg, AB, ABt, phixx, phix, lb, ub, mu, rel):
+    """The sweep's recursion in Python: the reference of controller.sweep_kernel (which
+    returns the same tuple), and what runs without numba."""
+    N, n = L.shape[0], phix.shape[0]
+    m = L.shape[1] - n
+    P = np.empty((N + 1, n, n))
+    p = np.empty((N + 1, n))
+    P[N], p[N] = phixx, phix
+    H = np.empty((N, m, m))
+    Qx_all, Qxx_all = np.empty((N, n)), np.empty((N, n, n))
+    qu_all, qux_all, quu_all = np.empty((N, m)), np.empty((N, m, n)), np.empty((N, m, m))
+    qp = BoxQP(m)
+    mu_eye = mu * np.eye(m)
+    dv0 = dv1 = 0.0
+    # LAPACK through scipy's thin wrappers: the same routines as np.linalg (potrf,
+    # syevd, gesv) at a quarter of the call overhead, which is what this loop pays
+    potrf, syevd, gesv = lapack.dpotrf, lapack.dsyevd, lapack.dgesv
+    for k in range(N - 1, -1, -1):
+        Q = L[k] + (ABt[k] @ P[k + 1]) @ AB[k]
+        q = lg[k] + ABt[k] @ p[k + 1]
+        Qxx, Qux, Qx, Qu = Q[:n, :n], Q[n:, :n], q[:n], q[n:]
+        S = Q[n:, n:]
+        Quu = 0.5 * (S + S.T)
+        if potrf(Quu)[1] != 0:     # make_pd: PD as it is, the common case
+            Quu = make_pd(Quu)
+        Hk = Quu + mu_eye if mu > 0 else Quu
+        if rel > 0:                # floor_eigenvalues of one matrix
+            w, V, info = syevd(Hk)
+            if info != 0:
+                raise np.linalg.LinAlgError(f"step {k}: eigenvalues did not converge")
+            w = np.maximum(w, rel * w[-1])
+            Hk = (V * w) @ V.T
+        # the full step at dx = 0 decides which controls the box clamps
+        rhs = np.empty((m, n + 1))
+        rhs[:, 0], rhs[:, 1:] = Qu, Qux
+        sol, info = gesv(Hk, rhs)[2:]
+        if info != 0:
+            raise np.linalg.LinAlgError(f"step {k}: singular QP Hessian")
+        du = -sol[:, 0]
+        lbk, ubk = lb[k], ub[k]
+        if (du >= lbk).all() and (du <= ubk).all():
+            Kf = -sol[:, 1:]
+        else:
+            du = qp.solve(Hk, Qu, lbk, ubk)
+            # a control daqp leaves within its tolerance of a bound is clamped (no gain)
+            tol = BOUND_TOL * (ubk - lbk)
+            free = (du > lbk + tol) & (du < ubk - tol)
+            Kf = np.zeros((m, n))
+            if free.any():
+                Kf[free] = -np.linalg.solve(Hk[np.ix_(free, free)], Qux[free])
+        dv0 += du @ Qu
+        dv1 += 0.5 * du @ Quu @ du
+        KQ = Kf.T @ Quu
+        Pk = Qxx + KQ @ Kf + Kf.T @ Qux + Qux.T @ Kf
+        P[k] = 0.5 * (Pk + Pk.T)
+        p[k] = Qx + KQ @ du + Kf.T @ Qu + Qux.T @ du
+        H[k] = Hk
+        Qx_all[k], Qxx_all[k] = Qx, Qxx
+        qu_all[k], qux_all[k], quu_all[k] = Qu, Qux, Quu
+    return P, p, H, Qx_all, Qxx_all, qu_all, qux_all, quu_all, dv0, dv1, 0
+
+
 class RiccatiSweep:
     """The DDP backward pass (box-DDP) along a measured reference: model derivatives once,
-    then `sweep(mu)` per regularisation (module docstring)."""
+    then `sweep(mu)` per regularisation (module docstring). `compiled`: the recursion in
+    controller.sweep_kernel (numba) where it is installed, else `_sweep_python`."""
+
+    compiled = True
 
     def __init__(self, problem, model, X: np.ndarray, U: np.ndarray, h_floor: float = 0.0):
         if not 0.0 <= h_floor <= 1.0:
@@ -169,60 +238,11 @@ class RiccatiSweep:
         L[:, :n, n:] = _t(d.lux)
         lg = np.concatenate([d.lx, d.lu], axis=1)
         lb, ub = prob.lo - U, prob.hi - U
-        P = np.empty((N + 1, n, n))
-        p = np.empty((N + 1, n))
-        P[N], p[N] = self.phixx, self.phix
-        H = np.empty((N, m, m))
-        Qx_all, Qxx_all = np.empty((N, n)), np.empty((N, n, n))
-        lm = LocalModel(np.empty((N, n)), np.empty((N, m)), np.empty((N, n, n)),
-                        np.empty((N, m, n)), np.empty((N, m, m)))
-        qp = BoxQP(m)
-        mu_eye = mu * np.eye(m)
-        rel = self.h_floor
-        dv0 = dv1 = 0.0
-        # LAPACK through scipy's thin wrappers: the same routines as np.linalg (potrf,
-        # syevd, gesv) at a quarter of the call overhead, which is what this loop pays
-        potrf, syevd, gesv = lapack.dpotrf, lapack.dsyevd, lapack.dgesv
-        for k in range(N - 1, -1, -1):
-            Q = L[k] + (ABt[k] @ P[k + 1]) @ AB[k]
-            q = lg[k] + ABt[k] @ p[k + 1]
-            Qxx, Qux, Qx, Qu = Q[:n, :n], Q[n:, :n], q[:n], q[n:]
-            S = Q[n:, n:]
-            Quu = 0.5 * (S + S.T)
-            if potrf(Quu)[1] != 0:     # make_pd: PD as it is, the common case
-                Quu = make_pd(Quu)
-            Hk = Quu + mu_eye if mu > 0 else Quu
-            if rel > 0:                # floor_eigenvalues of one matrix
-                w, V, info = syevd(Hk)
-                if info != 0:
-                    raise np.linalg.LinAlgError(f"step {k}: eigenvalues did not converge")
-                w = np.maximum(w, rel * w[-1])
-                Hk = (V * w) @ V.T
-            # the full step at dx = 0 decides which controls the box clamps
-            rhs = np.empty((m, n + 1))
-            rhs[:, 0], rhs[:, 1:] = Qu, Qux
-            sol, info = gesv(Hk, rhs)[2:]
-            if info != 0:
-                raise np.linalg.LinAlgError(f"step {k}: singular QP Hessian")
-            du = -sol[:, 0]
-            lbk, ubk = lb[k], ub[k]
-            if (du >= lbk).all() and (du <= ubk).all():
-                Kf = -sol[:, 1:]
-            else:
-                du = qp.solve(Hk, Qu, lbk, ubk)
-                free = (du > lbk) & (du < ubk)
-                Kf = np.zeros((m, n))
-                if free.any():
-                    Kf[free] = -np.linalg.solve(Hk[np.ix_(free, free)], Qux[free])
-            dv0 += du @ Qu
-            dv1 += 0.5 * du @ Quu @ du
-            KQ = Kf.T @ Quu
-            Pk = Qxx + KQ @ Kf + Kf.T @ Qux + Qux.T @ Kf
-            P[k] = 0.5 * (Pk + Pk.T)
-            p[k] = Qx + KQ @ du + Kf.T @ Qu + Qux.T @ du
-            H[k] = Hk
-            Qx_all[k], Qxx_all[k] = Qx, Qxx
-            lm.qu[k], lm.qux[k], lm.quu[k] = Qu, Qux, Quu
+        args = (L, lg, AB, ABt, np.ascontiguousarray(self.phixx, float), np.ascontiguousarray(self.phix, float),
+                np.ascontiguousarray(lb), np.ascontiguousarray(ub), float(mu), float(self.h_floor))
+        run = sweep_kernel.sweep if (self.compiled and sweep_kernel.available(m)) else _sweep_python
+        P, p, H, Qx_all, Qxx_all, qu, qux, quu, dv0, dv1, _ = run(*args)
+        lm = LocalModel(np.empty((N, n)), qu, np.empty((N, n, n)), qux, quu)
         lm.qx[:], lm.qxx[:] = Qx_all - p[:-1], Qxx_all - P[:-1]
         dv = np.array([dv0, dv1])
         self.expected = dv     # the full step's expected change: alpha dv[0] + alpha^2 dv[1]

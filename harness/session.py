@@ -31,6 +31,7 @@ import numpy as np
 
 from can_bridge.host import freeze_heap
 from can_bridge.rig import open_rig
+from controller import sweep_kernel
 from controller.homing import HomingError
 from controller.method import LearningMethod, Method, TimedPolicy
 from fmus.build import ensure_fmu
@@ -163,6 +164,9 @@ class Session:
         cache = Path(cfg.output.dir) / ".cache"
         if method_entry(cfg.method.name).uses_alg1:
             self.out(f"{cfg.method.name.upper()}: Algorithm 1 on the model (cached in {cache}) ...")
+        if sweep_kernel.needs_compile():      # once per install: numba compiles the sweep
+            self.out("compiling HIL-OC's sweep kernel with numba (once, about 20 s) ...")
+        sweep_kernel.warm()
         t = time.perf_counter()
         method = build_method(cfg, problem, model, cache)
         offline_s = time.perf_counter() - t

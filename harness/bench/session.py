@@ -16,6 +16,16 @@ its log to a temporary folder; then `hil analyze` reads it in a child process. R
     log per trial        file size / trials
     analyze              wall time and peak memory (max RSS) of `hil analyze LOG`
 
+and, measured in the same run on the same machine (named in the report), the anchors a user
+would pick instead and the ratios to them, which compare across machines where absolute
+times do not (they moved 2x between two machines of this kind):
+
+    FMPy                 simulate_fmu of the same FMU, T at dt, every step's outputs kept:
+                         sim s per wall s (best of 3); session / FMPy and one trial / FMPy
+    daqp                 daqp.solve of a random 3-variable box QP (the policy's size), p50;
+                         the policy in session / daqp
+    sweep / trial        the sweep's p50 against the trial's duration T
+
 No assertions: these machines are shared and noisy; ratios measured in one run hold best.
 """
 from __future__ import annotations
@@ -79,9 +89,49 @@ def policy_alone(config, log, k: int, rounds: int = 3) -> dict:
     return _pcts(np.asarray(times, float) / 1e3)
 
 
+def machine() -> str:
+    """The machine the figures were measured on: host, CPU model, cores, Python."""
+    import platform
+    cpu = platform.processor() or "?"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{platform.node()}: {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+def fmpy_anchor(fmu: str, T: float, dt: float, rounds: int = 3) -> float:
+    """Sim s per wall s of FMPy's own loop over the same FMU (best of `rounds`)."""
+    import fmpy
+    best = float("inf")
+    for _ in range(rounds):
+        t = time.perf_counter()
+        fmpy.simulate_fmu(fmu, stop_time=T, step_size=dt, output_interval=dt)
+        best = min(best, time.perf_counter() - t)
+    return T / best
+
+
+def daqp_anchor(n: int = 3, calls: int = 3000, seed: int = 0) -> float:
+    """p50 [us] of a bare daqp.solve of a random n-variable box QP, through its Python API."""
+    import daqp
+    rng = np.random.default_rng(seed)
+    times = []
+    A = np.zeros((0, n))
+    up, lo = np.full(n, 0.2), np.full(n, -0.2)
+    sense = np.zeros(n, dtype=np.int32)
+    for _ in range(calls):
+        M = rng.standard_normal((n, n))
+        H, f = M @ M.T + np.eye(n), rng.standard_normal(n)
+        t0 = time.perf_counter_ns()
+        daqp.solve(H, f, A, up, lo, sense)
+        times.append(time.perf_counter_ns() - t0)
+    return float(np.median(times)) / 1e3
+
+
 def run(config, out_dir: Path, keep: bool = False) -> dict:
-
-
     t = time.perf_counter()
     aborted = ""
     path = out_dir / "bench-session.mcap"
@@ -106,15 +156,24 @@ def run(config, out_dir: Path, keep: bool = False) -> dict:
              if len(trials) > 1 and not trials[-1]["summary"]["aborted"] else _pcts([]))
     pol = _pcts(np.concatenate(policy)) if policy else _pcts([])
     misses = [int(t["summary"].get("misses", 0)) for t in trials]
+    from fmus.build import ensure_fmu
+    fmpy_rate = fmpy_anchor(str(config.plant.fmu or ensure_fmu()), T, config.task.dt)
+    daqp_us = daqp_anchor()
+    loop = T / float(np.median(walls)) if walls else float("nan")
+    sweep = _pcts([t["summary"]["sweep_ms"] for t in trials[1:]])
     return {
+        "machine": machine(),
+        "fmpy_sim_s_per_wall_s": fmpy_rate, "daqp_solve_us": daqp_us,
+        "ratios": {"session_vs_fmpy": len(trials) * T / wall / fmpy_rate, "loop_vs_fmpy": loop / fmpy_rate,
+                   "policy_vs_daqp": pol["p50"] / daqp_us, "sweep_pct_of_trial": sweep["p50"] / (T * 1e3) * 100},
         "trials": len(trials), "T_s": T, "session_wall_s": wall,
         "timing": str(config.wire.effective_timing), "bus": config.wire.bus,
         "aborted": aborted, "misses_per_trial": misses,
         "miss_pct": 100.0 * sum(misses) / max(1, len(trials) * config.make_problem().N),
         "sim_s_per_wall_s": len(trials) * T / wall,
-        "loop_sim_s_per_wall_s": T / float(np.median(walls)) if walls else float("nan"),
+        "loop_sim_s_per_wall_s": loop,
         "trial_wall_s": _pcts(walls),
-        "sweep_ms": _pcts([t["summary"]["sweep_ms"] for t in trials[1:]]),
+        "sweep_ms": sweep,
         "encode_per_trial_s": _pcts(result.encode_s),
         "policy_in_session_us": pol, "policy_alone_us": alone,
         "policy_ratio": pol["p50"] / alone["p50"] if alone["p50"] else float("nan"),
@@ -127,6 +186,7 @@ def run(config, out_dir: Path, keep: bool = False) -> dict:
 
 
 def print_table(r: dict) -> None:
+    q = r["ratios"]
     def p(d, unit, scale=1.0, fmt=".1f"):
         return f"p50 {d['p50'] * scale:{fmt}} {unit}, p99 {d['p99'] * scale:{fmt}}, max {d['max'] * scale:{fmt}}"
     rows = [
@@ -143,6 +203,11 @@ def print_table(r: dict) -> None:
         ("compute in session", p(r["compute_in_session_us"], "us")),
         ("log per trial", f"{r['log_mb_per_trial']:.2f} MB ({r['log_mb']:.1f} MB in all)"),
         ("analyze", f"{r['analyze_s']:.2f} s, peak {r['analyze_peak_mb']:.0f} MB"),
+        ("machine", r["machine"]),
+        ("anchors", f"FMPy simulate_fmu {r['fmpy_sim_s_per_wall_s']:.1f} sim s per wall s; "
+                    f"daqp.solve (3 variables) p50 {r['daqp_solve_us']:.1f} us"),
+        ("ratios", f"session / FMPy {q['session_vs_fmpy']:.3f}, one trial's loop / FMPy {q['loop_vs_fmpy']:.3f}, "
+                   f"policy / daqp {q['policy_vs_daqp']:.2f}, sweep {q['sweep_pct_of_trial']:.1f} % of a trial"),
     ]
     w = max(len(k) for k, _ in rows)
     for k, v in rows:
