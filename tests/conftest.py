@@ -95,3 +95,22 @@ def device_state():
     """known_device_state, for fixtures that share a stand-in across tests."""
     return known_device_state
 
+
+
+@pytest.fixture(autouse=True)
+def _scheduling_restored():
+    """`hil plant` and `hil loop` set their own process's scheduling (SCHED_FIFO where
+    permitted), and a test that runs them in-process would leave the test process's main
+    thread there: every later test that busy-waits then starves the host (a whole run hung
+    so). Restored after each test."""
+    try:
+        old = os.sched_getscheduler(0), os.sched_getparam(0)
+    except (AttributeError, OSError):
+        yield
+        return
+    yield
+    try:
+        if (os.sched_getscheduler(0), os.sched_getparam(0)) != old:
+            os.sched_setscheduler(0, *old)
+    except OSError:
+        pass
