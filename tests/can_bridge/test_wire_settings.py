@@ -88,12 +88,13 @@ def test_the_wire_reaches_the_controller_and_the_stand_in_drives(virtual_bus):
 
 
 def test_the_wires_rpdo_timeout_faults_a_drive_whose_setpoints_stop(virtual_bus):
-    """rpdo_timeout = 3: setpoints lost on the wire from step 50 on (SYNC still comes) fault
+    """rpdo_timeout = 3 (lockstep: no deadline a loaded host could miss first): setpoints lost
+    on the wire from step 50 on (SYNC still comes) fault
     the drives after 3 SYNCs (EMCY 0x8250), which the run reports, saying the controller
     sent them: the drive's watchdog guards the wire and a dead master. (A controller that
     merely misses deadlines keeps feeding its last setpoints: bounded by max_missed.)"""
     from can_bridge.faults import parse_faults
-    spec = rig_for(virtual_bus, wire={"rpdo_timeout": 3, "timing": "realtime"},
+    spec = rig_for(virtual_bus, wire={"rpdo_timeout": 3, "timing": "lockstep"},
                    faults=parse_faults(["drop:rpdo,trials=0,steps=50-"]))
     with open_rig(spec) as rig:
         rig.ctl.reset_plant(X0)
