@@ -4,6 +4,7 @@ extraction with the DBC (MF4), and cantools decoding the log's own frames with t
 from __future__ import annotations
 
 import datetime as dt
+import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -40,9 +41,14 @@ def export(log, fmt, tmp_path):
     return out, r.stdout
 
 
+HAVE_ASAMMDF = importlib.util.find_spec("asammdf") is not None
+
+
 def test_every_format_holds_every_frame_and_says_how_many(session, tmp_path):
     frames = open_log(session).frames()
-    readers = {"blf": can.BLFReader, "asc": can.ASCReader, "log": can.CanutilsLogReader, "mf4": can.io.MF4Reader}
+    readers = {"blf": can.BLFReader, "asc": can.ASCReader, "log": can.CanutilsLogReader}
+    if HAVE_ASAMMDF:
+        readers["mf4"] = can.io.MF4Reader
     for fmt, reader in readers.items():
         out, stdout = export(session, fmt, tmp_path)
         got = list(reader(str(out)))
@@ -55,6 +61,7 @@ def test_every_format_holds_every_frame_and_says_how_many(session, tmp_path):
         assert sum(m.is_error_frame for m in got) == 4, fmt
 
 
+@pytest.mark.skipif(not HAVE_ASAMMDF, reason="the mf4 extra (asammdf) is not installed: pip install -e '.[mf4]'")
 def test_mf4_decodes_into_signals_with_the_dbc(session, tmp_path):
     """asammdf's bus-logging extraction of the MF4, with the DBC, gives per message the same
     physical values as cantools decoding the log's frames (drive torque, encoder angle)."""
