@@ -22,6 +22,7 @@ from harness.log.channels import TOPICS, message_class
 from harness.log.writer import SCHEMAS
 from google.protobuf.unknown_fields import UnknownFieldSet
 from harness.session import Session
+from support import wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -126,7 +127,15 @@ def test_vcan_log_equals_an_independent_recording_of_the_bus(tmp_path, vcan_chan
     try:
         res = Session(short(tmp_path, f"socketcan:{vcan_channel}", "vcan-audit"),
                       out=lambda *_: None).run()
-        time.sleep(0.3)
+        # the recorder has caught up when it holds the log's last frame as often as the
+        # log does (a paused guest delivers late; a fixed sleep missed a final heartbeat)
+        last = [(f["id"], tuple(f["data"])) for f in frames_of(open_log(res.path))]
+        want = last.count(last[-1])
+
+        def caught_up():
+            rows = [tuple(json.loads(x)) for x in rec_file.read_text().splitlines() if x.strip()]
+            return sum((i, tuple(d)) == last[-1] for i, d in rows) >= want
+        wait_for(caught_up, timeout=30, poll=0.05)
     finally:
         recorder.terminate()
         recorder.wait(10)
