@@ -43,7 +43,7 @@ import uuid
 from can_bridge.wire.bus import parse_spec
 from harness import campaign_report
 from harness.config import SECTIONS, Config, load, parse_sets, read_toml
-from harness.methods import build_method, entry as method_entry
+from harness.methods import build_method, needs_alg1
 from harness.outputs import Progress, duration, file_errors, output_file
 from harness.session import Session, Terminated, threading_main
 from plants.errors import UserError
@@ -339,7 +339,7 @@ def prepare_method(cfg: Config) -> None:
 
 
 def session_need(cfg: Config):
-    if not method_entry(cfg.method.name).uses_alg1:
+    if not needs_alg1(cfg):
         return None
     d = cfg.as_dict()
     key = json.dumps([d["task"], d["model"], d["method"]["hessian"], d["method"]["alg1_max_iter"],

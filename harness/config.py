@@ -18,6 +18,7 @@ Every error names the field and what was expected, in one line (plants.errors.Us
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields, replace
+from enum import StrEnum
 from pathlib import Path
 import tomllib
 
@@ -30,13 +31,18 @@ from controller.problem import ArmTask, ModelSettings, model_problem
 from harness import methods
 from harness.outputs import name_problem
 from plants.errors import UserError
-from plants.fields import Settings, SettingError, explain as explain_fields, number, redefault, table, text
+from plants.fields import Settings, SettingError, choice, explain as explain_fields, number, redefault, table, text
 from plants.params import parse_overrides
 from plants.params_file import load_params_file
 
 
 class ConfigError(UserError):
     pass
+
+
+class Start(StrEnum):
+    ZERO = "zero"      # HIL-OC's first trial at u = 0 (Algorithm 2)
+    MODEL = "model"    # at the model's own optimum (Algorithm 1 on the model, FF's inputs)
 
 
 @dataclass(frozen=True)
@@ -59,6 +65,7 @@ class MethodSettings(HILOCSettings):
     rti_every: int = number(20, positive=True, integer=True)   # steps between RTI-MPC's QP solves
     rti_horizon: int = number(0, nonneg=True, integer=True)   # steps; 0 = the rest of the task
     alg1_max_iter: int = number(300, positive=True, integer=True)   # Algorithm 1's iteration budget (FF, FB, RTI)
+    start: Start = choice(Start.ZERO)   # HIL-OC's first trial: u = 0, or the model's optimum (Algorithm 1)
 
     def check(self) -> None:
         super().check()

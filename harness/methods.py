@@ -86,7 +86,8 @@ def alg1_cached(config, problem, model, cache_dir: Path):
 # ---- the built-in methods (the paper's Algorithm 2 and its baselines)
 
 def _hiloc(config, problem, model, cache_dir):
-    return HILOC(problem, model, settings=config.hiloc_settings())
+    U0 = alg1_cached(config, problem, model, cache_dir).U if config.method.start == "model" else None
+    return HILOC(problem, model, U0, settings=config.hiloc_settings())
 
 
 def _ff(config, problem, model, cache_dir):
@@ -149,6 +150,12 @@ def entry(name: str) -> MethodEntry:
 def label(name: str) -> str:
     reg = registry()
     return reg[name].label if name in reg else name
+
+
+def needs_alg1(config) -> bool:
+    """Whether config's method runs Algorithm 1 on the model first (FF, FB, RTI; HIL-OC
+    started at the model's optimum)."""
+    return entry(config.method.name).uses_alg1 or (config.method.name == "hiloc" and config.method.start == "model")
 
 
 def build_method(config, problem, model, cache_dir: Path):

@@ -41,7 +41,7 @@ from harness.log.analyze import open_log
 from harness.log.channels import TOPICS, message_trial
 from harness.log.viewer import PROTO as VIEWER_PROTO, geometry as viewer_geometry
 from harness.log.writer import LogExists, McapLog, exists_message, stamp
-from harness.methods import build_method, entry as method_entry
+from harness.methods import build_method, needs_alg1
 from harness.trial import FrameBuffer, run_trial
 from plants.errors import UserError
 from plants.params_file import params_file_warning
@@ -162,7 +162,7 @@ class Session:
         if path.exists() and not self.overwrite:
             raise LogExists(exists_message(path))
         cache = Path(cfg.output.dir) / ".cache"
-        if method_entry(cfg.method.name).uses_alg1:
+        if needs_alg1(cfg):
             self.out(f"{cfg.method.name.upper()}: Algorithm 1 on the model (cached in {cache}) ...")
         if sweep_kernel.needs_compile():      # once per install: numba compiles the sweep
             self.out("compiling HIL-OC's sweep kernel with numba (once, about 20 s) ...")

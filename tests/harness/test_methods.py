@@ -102,3 +102,28 @@ def test_algorithm1_says_how_far_it_got_and_a_budget_that_does_not_apply_is_a_wa
     assert r.returncode == 0, r.stderr
     assert "hil: warning: --trials 3: fb runs one trial (it does not learn between trials)" in r.stderr
     assert [e.name for e in methods.BUILTIN if e.one_trial] == ["ff", "fb", "rti"]
+
+
+def test_hiloc_started_at_the_models_optimum_runs_ffs_inputs_first(tmp_path):
+    """`method.start = "model"`: HIL-OC's first trial is Algorithm 1's optimum on the model,
+    open loop: the same measured cost as the FF session (the same inputs on the same plant),
+    and the next trial is HIL-OC's update around it."""
+    from harness.config import Config
+    from harness.log.analyze import open_log
+    from harness.session import Session
+
+    def costs(**method):
+        cfg = Config().with_overrides(task={"T": 0.2}, method=method,
+                                      output={"dir": str(tmp_path), "name": method["name"] + method.get("start", "")})
+        res = Session(cfg, out=lambda *_: None).run()
+        return [t["summary"]["cost"] for t in open_log(res.path).trials()]
+
+    assert methods.needs_alg1(Config().with_overrides(method={"start": "model"}))
+    assert not methods.needs_alg1(Config())
+    ff = costs(name="ff")
+    started = costs(name="hiloc", start="model", max_trials=2)
+    zero = costs(name="hiloc", max_trials=1)
+    assert len(ff) == 1 and len(started) == 2
+    assert started[0] == ff[0] and started[0] != zero[0]
+    with pytest.raises(ConfigError, match=r"config method\.start: expected one of zero, model"):
+        from_dict({"method": {"start": "optimum"}})
