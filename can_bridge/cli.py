@@ -47,7 +47,12 @@ def add_plant_options(p: argparse.ArgumentParser) -> None:
                         "(default); delayed: one period later, as real CST drives do")
     p.add_argument("--encoder-noise", type=float, default=0.0, metavar="RAD",
                    help="Gaussian angle noise before 12-bit quantisation (default 0)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the encoder noise (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the encoder noise and the start error (default 0)")
+    p.add_argument("--start-error", type=float, default=0.0, metavar="COUNTS",
+                   help="a bench reset lands up to COUNTS encoder counts from q0 per joint, as homing "
+                        "leaves a robot (default 0: exactly at x0)")
+    p.add_argument("--start-velocity", type=float, default=0.0, metavar="RAD/S",
+                   help="and moving at up to RAD/S per joint (default 0)")
     p.add_argument("--sched", choices=choices(Scheduling), default=Scheduling.AUTO.value,
                    help="process scheduling: auto = SCHED_FIFO where permitted (default), "
                         "batch = SCHED_BATCH (see can_bridge.host.set_scheduling)")
@@ -62,6 +67,7 @@ def add_plant_options(p: argparse.ArgumentParser) -> None:
 def plant_settings(args) -> PlantSettings:
     return PlantSettings(fmu=args.fmu or "", params=parse_overrides(args.param),
                          encoder_noise=args.encoder_noise, seed=args.seed,
+                         start_error=args.start_error, start_velocity=args.start_velocity,
                          reset=not args.no_reset, answer_order=args.answer_order,
                          sched=args.sched)
 

@@ -103,6 +103,7 @@ class PlantProcess:
                          sync_loss_cycles=self.sync_loss_cycles, rpdo_timeout=self.rpdo_timeout,
                          truth_stream=self.truth_stream,
                          encoder_noise=p.encoder_noise, seed=p.seed, reset=p.reset,
+                         start_error=p.start_error, start_velocity=p.start_velocity,
                          answer_order=p.answer_order, on_step=on_step, on_frame=on_frame)
         if self.encoder_fault_at is not None:
             k0 = self.encoder_fault_at

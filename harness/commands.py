@@ -128,6 +128,11 @@ def register(sub) -> None:
     arm.add_argument("--sensing", dest="columns", default="ideal,encoders",
                      help="columns: ideal, encoders (default both)")
     arm.add_argument("--no-rti", action="store_true", help="skip RTI-MPC (the slowest, minutes per trial)")
+    arm.add_argument("--start-error", type=float, default=0.0, metavar="COUNTS",
+                     help="also run the HIL-OC rows with every trial starting up to COUNTS encoder counts "
+                          "from q0 per joint, as homing leaves a robot (default 0: not run)")
+    arm.add_argument("--start-velocity", type=float, default=0.0, metavar="RAD/S",
+                     help="and moving at up to RAD/S per joint (with --start-error; default 0)")
     arm.add_argument("--config", metavar="FILE", help="base configuration (default: the built-in one)")
     arm.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override one field")
     arm.add_argument("--out", default="logs/bench-arm", help="folder for the sessions' logs")

@@ -198,11 +198,21 @@ def _section(sec: str, body: dict):
 
 
 def _check_across(out: dict) -> None:
-    """The rules that need more than one section: a model the sweep can use at task.dt."""
+    """The rules that need more than one section: a model the sweep can use at task.dt, and
+    a start error every trial's start check can accept."""
     why = model_problem(out["model"].arm_params(), out["task"].dt, out["model"].substeps)
     if why:
         src = out["model"].params_file or "model.params"
         raise ConfigError(f"config model ({src}): the model cannot be used: {why}")
+    plant, homing = out["plant"], out["homing"]
+    # a true angle e counts off reads up to e + 1/2 counts off (the encoder rounds)
+    if plant.start_error + 0.5 > homing.tolerance_counts:
+        raise ConfigError(f"config plant.start_error: expected at most homing.tolerance_counts - 0.5 = "
+                          f"{homing.tolerance_counts - 0.5:g} counts (every start would be refused), "
+                          f"got {plant.start_error:g}")
+    if plant.start_velocity > homing.velocity_tolerance:
+        raise ConfigError(f"config plant.start_velocity: expected at most homing.velocity_tolerance = "
+                          f"{homing.velocity_tolerance:g} rad/s, got {plant.start_velocity:g}")
 
 
 def from_dict(d: dict) -> Config:

@@ -182,7 +182,8 @@ class PlantNode(PlantServices, CanNode):
                  sync_timeout: float = 1.0, sync_loss_cycles: int = 8,
                  rpdo_timeout: int = 10, heartbeat_ms: int = 200, truth_stream: bool = False,
                  encoder_noise: float = 0.0, encoder_offsets: Optional[Sequence[float]] = None,
-                 seed: Optional[int] = None, max_torque: int = codec.TORQUE_LIMIT_PERMILLE,
+                 seed: Optional[int] = None, start_error: float = 0.0, start_velocity: float = 0.0,
+                 max_torque: int = codec.TORQUE_LIMIT_PERMILLE,
                  answer_order: str | AnswerOrder = AnswerOrder.ARBITRATION, reset: bool = True,
                  on_step: Optional[Callable[[PlantStep], None]] = None,
                  on_frame: Optional[canbus.FrameHook] = None) -> None:
@@ -217,6 +218,14 @@ class PlantNode(PlantServices, CanNode):
         self.heartbeat_ms = int(heartbeat_ms)
         self.truth_stream = bool(truth_stream)
         self.encoders = Encoders(encoder_offsets, encoder_noise, seed)
+        for name, v in (("start_error", start_error), ("start_velocity", start_velocity)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v < math.inf:
+                raise UserError(f"{name} {v!r}: expected a finite number >= 0")
+        # where a bench reset lands: x0 plus up to start_error counts and start_velocity rad/s
+        # per joint (uniform), as homing leaves a robot; its own stream, so the encoder
+        # noise of a seed is the same with and without it
+        self.start_error, self.start_velocity = float(start_error), float(start_velocity)
+        self._start_rng = np.random.default_rng([0 if seed is None else seed, 0x57A27])
         # fault injection (can_bridge.faults): hook(i, drive, per mille) -> per mille the motor
         # makes; it may change what the drive reports (drive.applied, internal limit) or fault it
         self.drive_hook: Optional[Callable[[int, _DriveIO, int], int]] = None
@@ -377,13 +386,18 @@ class PlantNode(PlantServices, CanNode):
 
     # ------------------------------------------------------------------ bench services
     def reset(self, x0: Optional[Sequence[float]] = None) -> np.ndarray:
-        """Bench reset: FMU back to x0 (given, else the bench x0, else the FMU's), setpoints
-        cleared; the next SYNC samples x0 without stepping."""
+        """Bench reset: FMU back to x0 (given, else the bench x0, else the FMU's; off by the
+        start error when one is set), setpoints cleared; the next SYNC samples it without
+        stepping."""
         with self._lock:
             if x0 is not None:
                 self.x0 = np.asarray(x0, dtype=float).reshape(6)
             self.x = np.asarray(self.plant.reset(self.x0), dtype=float)
             self._x_reset = self.x.copy()
+            if self.start_error or self.start_velocity:
+                off = np.concatenate([self._start_rng.uniform(-1, 1, 3) * self.start_error * codec.COUNT,
+                                      self._start_rng.uniform(-1, 1, 3) * self.start_velocity])
+                self.x = np.asarray(self.plant.reset(self._x_reset + off), dtype=float)
             for d in self.drives:
                 d.latched = d.pending = d.applied = 0
                 d.fresh = False

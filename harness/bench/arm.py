@@ -70,6 +70,7 @@ def _run(cfg: Config) -> dict:
     out = {"log": str(res.path), "cost": best["cost"], "cost_true": best["cost_true"],
            "trials": len(rows), "per_trial": [(r["cost"], r["cost_true"], r["accepted"], r["alpha"]) for r in rows]}
     X = _truth_states(log, best["trial"])
+    out["q_end"] = X[-1, :3].tolist() if X is not None else None
     out["growth"] = growth(X) if X is not None else float("nan")
     out["unstable"] = bool(X is not None and diverged(X))
     phases = _phase_stats(getattr(session.method, "policy", None))
@@ -91,6 +92,18 @@ def _slug(label: str) -> str:
     return "".join(c if c.isalnum() else "-" for c in label.lower().replace("+", "plus")).strip("-").replace("--", "-")
 
 
+def fold(q_end) -> str:
+    """The basin a trajectory ended in, by the signs of the elbow and wrist angles at T (the
+    same end-effector path can be reached folded either way)."""
+    if q_end is None:
+        return "?"
+    return " ".join(f"q{i + 1}{'+' if q_end[i] >= 0 else '-'}" for i in (1, 2))
+
+
+def start_label(label: str, counts: float, velocity: float) -> str:
+    return f"{label}, start +-{counts:g} counts" + (f" +-{velocity:g} rad/s" if velocity else "")
+
+
 def trial_stats(per_trial: list, u0: float) -> dict:
     """From (cost, cost_true, accepted, alpha) per trial: trials (initial included) until the
     reference's true cost is 90 % below the u = 0 trial's, and the worst trial's true cost
@@ -107,18 +120,26 @@ def trial_stats(per_trial: list, u0: float) -> dict:
 
 
 def run(out: Path, trials: int, sensings: list[str], rti: bool, base: Config | None = None,
-        workers: int = 1, scheduler: str | None = None) -> dict:
+        workers: int = 1, scheduler: str | None = None, start_error: float = 0.0,
+        start_velocity: float = 0.0) -> dict:
+    """Every method per sensing column; with a start error, the HIL-OC rows once more with
+    every bench reset landing up to start_error counts (and start_velocity rad/s) from x0."""
     base = base or Config()
     stamp = time.strftime("%Y%m%d-%H%M%S")
     methods = [(label, {"method": {"name": "hiloc", "max_trials": trials, **over}})
                for label, over in HILOC_VARIANTS.items()]
+    if start_error or start_velocity:
+        methods += [(start_label(label, start_error, start_velocity),
+                     {**over, "plant": {"start_error": start_error, "start_velocity": start_velocity}})
+                    for label, over in list(methods)]
+    hiloc_rows = {label for label, _ in methods}
     methods += [("FF", {"method": {"name": "ff"}}),
                ("FB", {"method": {"name": "fb"}})]
     if rti:
         methods.append(("RTI", {"method": {"name": "rti"}}))
     methods.append(("ideal", {"method": {"name": "ff"}, "model": {"preset": "TRUE"}}))
     progress = Progress(len(methods) * len(sensings), "bench arm")
-    result = {"trials": trials, "columns": {}}
+    result = {"trials": trials, "columns": {}, "start_error": start_error, "start_velocity": start_velocity}
     jobs = []   # (sensing, label, config): all sessions at once on the campaign engine
     for sensing in sensings:
         for label, over in methods:
@@ -134,10 +155,13 @@ def run(out: Path, trials: int, sensings: list[str], rti: bool, base: Config | N
         ff = col["FF"]["cost_true"]
         u0 = col["HIL-OC"]["per_trial"][0][1] if "HIL-OC" in col else float("nan")  # u = 0, true
         result.setdefault("u0_cost_true", {})[sensing] = u0
+        exact = fold(col["ideal"].get("q_end"))
         for label, v in col.items():
             v["pct_of_ff"] = v["cost_true"] / ff * 100
             v["pct_of_u0"] = v["cost_true"] / u0 * 100
-            if label in HILOC_VARIANTS:
+            v["basin"] = fold(v.get("q_end"))
+            v["exact_basin"] = v["basin"] == exact
+            if label in hiloc_rows:
                 v.update(trial_stats(v["per_trial"], u0))
         result["columns"][sensing] = col
     return result
@@ -163,8 +187,32 @@ def print_table(result: dict) -> None:
                            if ph[p].get("n") else "-")
             print(f"RTI ({c}, every {ph['every']} steps, horizon {ph['horizon']} steps): feedback {f('feedback')}; "
                   f"preparation {f('preparation')}; feedback QPs {ph['feedback_qp']}, failures {ph['failures']}")
+    print()
+    print("per method and column: the trial at which the true cost is 90 % below the u = 0 trial's "
+          "(trials counted from 1, the first included), the worst trial over its reference, and the "
+          "basin (signs of q2, q3 at T; * = the exact model's optimum's)")
     for c in cols:
-        for label in (k for k in result["columns"][c] if k in HILOC_VARIANTS):
+        col = result["columns"][c]
+        print(f"  {c}:")
+        for label, v in col.items():
+            t90 = v.get("trials_to_90pct")
+            worst = v.get("worst_over_reference")
+            print(f"    {label:<50} {v['pct_of_ff']:8.3g} % FF {v['pct_of_u0']:8.3g} % u0  "
+                  f"90 % at {t90 if t90 else '-':>3}  worst {f'{worst:5.2f}x' if worst is not None else '    -'}  "
+                  f"{v['basin']}{'*' if v['exact_basin'] else ' '}")
+    e, ev = result.get("start_error", 0.0), result.get("start_velocity", 0.0)
+    if e or ev:
+        print()
+        for c in cols:
+            col = result["columns"][c]
+            for label in HILOC_VARIANTS:
+                moved = start_label(label, e, ev)
+                if label in col and moved in col:
+                    a, b = col[label]["cost_true"], col[moved]["cost_true"]
+                    print(f"{label} ({c}): exact resets {a:.4g}, {moved.split(', ', 1)[1]} {b:.4g} "
+                          f"({(b / a - 1) * 100:+.1f} %)")
+    for c in cols:
+        for label in (k for k in result["columns"][c] if "trials_to_90pct" in result["columns"][c][k]):
             h = result["columns"][c][label]
             seq = " ".join(f"{ct:.3g}{'' if acc else 'x'}" for _, ct, acc, _ in h["per_trial"])
             print(f"{label} ({c}): 90 % below u = 0 after {h.get('trials_to_90pct') or '-'} trials, worst "
@@ -260,7 +308,11 @@ def cmd(args) -> int:
     prepare_outputs(args.json, args.plot)   # before minutes of sessions, not after
     base = load_config(args)
     out = Path(args.out)
-    result = run(out, args.trials, sensings, not args.no_rti, base, workers_of(args), getattr(args, "scheduler", None))
+    for name, v in (("--start-error", args.start_error), ("--start-velocity", args.start_velocity)):
+        if not 0.0 <= v < float("inf"):
+            raise UserError(f"{name} {v!r}: expected a finite number >= 0")
+    result = run(out, args.trials, sensings, not args.no_rti, base, workers_of(args), getattr(args, "scheduler", None),
+                 args.start_error, args.start_velocity)
     with report_stream(args.json) as stdout:
         print_table(result)
         if args.json:

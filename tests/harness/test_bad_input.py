@@ -252,6 +252,14 @@ def test_a7_a8_bench_timing_and_lqr(tmp_path):
     assert r.returncode == 0 and json.loads((tmp_path / "m" / "f.json").read_text())["points"]
 
 
+def test_a_start_error_out_of_range_is_one_line(tmp_path):
+    one_line_error(hil("bench", "arm", "--start-error", "-1", "--out", tmp_path), "--start-error -1.0: expected a finite number >= 0")
+    one_line_error(hil("bench", "arm", "--start-error", "3", "--no-rti", "--out", tmp_path),
+                   "config plant.start_error: expected at most homing.tolerance_counts - 0.5 = 2.5 counts")
+    one_line_error(hil("run", "--set", "plant.start_velocity=1", "--out", tmp_path),
+                   "config plant.start_velocity: expected at most homing.velocity_tolerance = 0.05 rad/s, got 1")
+
+
 def test_a7_a8_bench_arm(tmp_path):
     from can_bridge.wire.settings import WireSettings
 

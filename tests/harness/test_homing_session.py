@@ -139,3 +139,65 @@ def test_homing_over_vcan_with_a_plant_that_does_not_reset(tmp_path, vcan_channe
     for t in log.trials():
         x0 = t["steps"]["x"][0]
         assert np.all(np.abs(x0[:3] - np.asarray(X0[:3])) <= 3 * COUNT + 1e-12), t["trial"]
+
+
+# ---- starts that are not exactly x0 (plant.start_error) -------------------------------------
+
+def _starts(log):
+    """Per trial: the FMU's true state at SYNC 0 and the controller's measured one."""
+    truth = {m["trial"]: np.r_[m["q"], m["qd"]] for _, m in log.topic("/plant/truth") if m["j"] == 0}
+    steps = log.steps
+    return {t: (truth[t], steps[t]["x"][0], steps[t]["dx"][0]) for t in sorted(truth)}
+
+
+@pytest.fixture(scope="module")
+def moved(tmp_path_factory):
+    """Bench resets that land up to 2 counts and 0.02 rad/s off, as homing leaves a robot."""
+    tmp = tmp_path_factory.mktemp("start")
+    out = {}
+    for name in ("a", "b"):
+        s = session(tmp, name, f"virtual:start-{name}", plant={"start_error": 2, "start_velocity": 0.02},
+                    wire={"sensing": "encoders"})
+        res = s.run()
+        out[name] = (res, open_log(res.path))
+    return out
+
+
+def test_a_start_error_moves_every_trials_true_start_within_its_bounds_the_same_for_a_seed(moved):
+    (res, log), (_, log_b) = moved["a"], moved["b"]
+    starts = _starts(log)
+    assert len(starts) == TRIALS
+    q0 = np.asarray(X0[:3])
+    truths = np.array([t for t, _, _ in starts.values()])
+    assert np.all(np.abs(truths[:, :3] - q0) <= 2 * COUNT * (1 + 1e-12))
+    assert np.all(np.abs(truths[:, 3:]) <= 0.02)
+    assert np.all(np.abs(truths[:, :3] - q0).max(axis=1) > 0.1 * COUNT)      # off x0, every trial
+    assert len({tuple(t) for t in truths}) == TRIALS                          # a new draw per reset
+    assert np.array_equal(truths, np.array([t for t, _, _ in _starts(log_b).values()]))   # the seed's
+
+
+def test_each_trial_is_controlled_from_its_measured_start_not_from_x0(moved):
+    """The policy's dx at SYNC 0 is the measured start against the reference's measured start
+    (the sweep ran along that trajectory): not x0, and not the true state."""
+    res, log = moved["a"]
+    starts = _starts(log)
+    for t, (truth, measured, _) in starts.items():   # the encoders' reading of the true start
+        assert np.all(np.abs(measured[:3] - truth[:3]) <= 0.5 * COUNT + 1e-12), t
+    ref = 0
+    for out in res.outcomes[1:]:
+        t = out.trial
+        _, measured, dx = starts[t]
+        assert np.allclose(dx, measured - starts[ref][1], atol=1e-12), t
+        assert not np.allclose(dx, 0.0)
+        if out.accepted:
+            ref = t
+
+
+def test_a_start_error_the_start_check_would_refuse_is_a_config_error():
+    from harness.config import ConfigError
+    with pytest.raises(ConfigError, match=r"^config plant\.start_error: expected at most homing\.tolerance_counts "
+                                          r"- 0\.5 = 2\.5 counts .* got 3$"):
+        Config().with_overrides(plant={"start_error": 3})
+    Config().with_overrides(plant={"start_error": 3}, homing={"tolerance_counts": 4})
+    with pytest.raises(ConfigError, match=r"^config plant\.start_velocity: expected at most homing\.velocity_tolerance"):
+        Config().with_overrides(plant={"start_velocity": 1.0})
