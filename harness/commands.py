@@ -116,6 +116,15 @@ def register(sub) -> None:
                      help="per-step QP Hessian of HIL-OC (default both: ddp is primary)")
     lqr.add_argument("--max-trials", type=int, default=50, help="HIL-OC trial budget (default 50)")
     lqr.add_argument("--alpha0", type=float, default=1.0, help="HIL-OC's first alpha (default 1)")
+    lqr.add_argument("--start", choices=("model", "zero"), default="model",
+                     help="first trial of HIL-OC and + learning: Algorithm 1's closed loop on the model "
+                          "(FB), or u = 0 (default model; HIL-OC (paper) always starts at u = 0)")
+    lqr.add_argument("--tau0", type=float, default=1.0,
+                     help="trust policy's first cap on the expected decrease, fraction of the cost "
+                          "(default 1; 0.25 is the policy's own)")
+    lqr.add_argument("--excite", type=float, default=0.25,
+                     help="+ learning: excitation in its first trial, fraction of the box's half-width "
+                          "(default 0.25; 0: none)")
     add_engine_options(lqr, jobs_alias=True)
     lqr.add_argument("--plot", default=None, metavar="FILE.png", help="write log eps against s")
     lqr.add_argument("--json", default=None, metavar="FILE", help="write every number as JSON (- for stdout)")

@@ -15,8 +15,9 @@ import numpy as np
 
 from controller.baselines import FB, FF, LinearMPC, LinearMPCPolicy, algorithm1
 from controller.direct import solve_lqr_direct
-from controller.hiloc import HILOC, HILOCSettings, OnlineStep, offline_sweep
+from controller.hiloc import HILOCSettings, OnlineStep, OpenLoop, offline_sweep
 from controller.learning import LinearLearner
+from controller.start import Excited, StartedHILOC, excitation
 from controller.method import Hessian
 from controller.problem import ArmDiscreteModel, ArmReachProblem, LinearModel, LQRProblem
 from harness.bench.arm import trials_plot_path
@@ -42,6 +43,11 @@ class LQRSetup:
     alpha0: float = 1.0
     hessians: tuple[str, ...] = tuple(h.value for h in Hessian)
     mpc_horizons: tuple[int, ...] = (20, 1)
+    # the first trial of "HIL-OC" and "HIL-OC + learning" (controller.start): "model" runs
+    # Algorithm 1's optimum on the model in closed loop (FB's policy), "zero" u = 0 open loop
+    start: str = "model"
+    tau0: float | None = 1.0    # the trust policy's first cap (None: its own TAU0 = 0.25)
+    excite: float = 0.25        # "+ learning": excitation added to its first trial (x box half-width)
 
     def build(self):
         """(family, the problem discretised with the TRUE system): for I_opt and for the
@@ -74,19 +80,51 @@ def lqr_optimum(setup: LQRSetup) -> dict:
     return {"I_opt": I_opt, "kkt_residual": kkt}
 
 
-def hiloc_variants(setup: LQRSetup, prob, model):
-    """(name, settings, learner) of the HIL-OC columns: the paper's rule per QP Hessian, the
-    trust-region step, and the trust-region step with the model re-identified per trial
-    (its problem rebuilt with the learned system: the cost is discretised with the model)."""
+START_CHOICES = ("model", "zero")
+EXCITATION_SEED = 0     # one fixed sign sequence for every system: nothing tuned per seed
+
+
+@dataclass(frozen=True)
+class Variant:
+    name: str
+    settings: HILOCSettings
+    learner: object = None
+    first: object = None        # the first trial's policy factory (None: u = 0 open loop)
+    tau0: float | None = None
+
+
+def hiloc_variants(setup: LQRSetup, prob, model, sol=None) -> list[Variant]:
+    """The HIL-OC columns: the paper's rule per QP Hessian (u = 0 first, as Algorithm 2 is
+    stated), the trust-region step, and the trust-region step with the model re-identified
+    per trial (its problem rebuilt with the learned system: the cost is discretised with the
+    model). The last two start as `setup.start` says (controller.start): with "model" at
+    Algorithm 1's closed loop on the model (`sol`, FB's policy); with learning, that first
+    trial also carries an excitation of `setup.excite` of the box, so that it alone
+    identifies [Ad Bd]."""
 
     out = []
     for hessian in setup.hessians:
         name = "HIL-OC (paper)" if hessian == setup.hessians[0] else f"HIL-OC (paper, {hessian})"
-        out.append((name, HILOCSettings(hessian=hessian, alpha0=setup.alpha0,
-                                        max_trials=setup.max_trials), None))
+        out.append(Variant(name, HILOCSettings(hessian=hessian, alpha0=setup.alpha0,
+                                               max_trials=setup.max_trials)))
+    if setup.start not in START_CHOICES:
+        raise ValueError(f"start: expected one of {', '.join(START_CHOICES)}, got {setup.start!r}")
+    if setup.start == "model":
+        if sol is None:
+            raise ValueError("start 'model': Algorithm 1's solution on the model is needed")
+        base = FB(prob, sol).next_policy
+    else:
+        base = None
+    if setup.excite > 0:
+        E = excitation(prob, setup.excite, EXCITATION_SEED)
+        zero = np.zeros((prob.N, prob.m))
+        excited = lambda: Excited(base() if base else OpenLoop(zero), prob, E)  # noqa: E731
+    else:
+        excited = base
     trust = HILOCSettings(alpha_policy="trust", learning="off", max_trials=setup.max_trials)
-    out.append(("HIL-OC", trust, None))
-    out.append(("HIL-OC + learning", trust, LinearLearner(prob, model, rebuild=setup.controller)))
+    out.append(Variant("HIL-OC", trust, None, base, setup.tau0))
+    out.append(Variant("HIL-OC + learning", trust, LinearLearner(prob, model, rebuild=setup.controller),
+                       excited, setup.tau0))
     return out
 
 
@@ -115,8 +153,9 @@ def lqr_point(args: tuple[LQRSetup, float, float]) -> dict:
     for horizon in setup.mpc_horizons:
         method = LinearMPC(prob, model.Ad, model.Bd, horizon)
         record(method.name, run_method(method, plant, prob)[-1])
-    for name, settings, learner in hiloc_variants(setup, prob, model):
-        h = HILOC(prob, model, settings=settings, learner=learner)
+    for v in hiloc_variants(setup, prob, model, sol):
+        name = v.name
+        h = StartedHILOC(prob, model, first=v.first, tau0=v.tau0, settings=v.settings, learner=v.learner)
         trials = run_method(h, plant, prob)
         costs = [truth.cost(X, U) for X, U, _ in trials]
 
@@ -180,8 +219,13 @@ def print_lqr_table(result: dict, rows: list[float] | None = None) -> None:
         points = chosen
     names = list(points[0]["methods"])
     print(f"I_opt = {result['I_opt']:.10g}   KKT residual of the direct solution = {result['kkt_residual']:.2e}")
+    st = result["setup"]
     print("cost error eps = (I - I_opt) / I_opt in %; HIL-OC: trials run / accepted, and trials "
-          "until within 0.5 % and 0.05 %")
+          "until within 0.5 % and 0.05 % (the first trial counted as 1)")
+    first = ("Algorithm 1's closed loop on the model (FB)" if st.get("start", "zero") == "model" else "u = 0")
+    print(f"first trial: HIL-OC (paper) u = 0; HIL-OC {first}; + learning {first}"
+          + (f" + excitation +-{st['excite']:g} of the box" if st.get("excite", 0) > 0 else "")
+          + f"; trust cap tau0 = {st.get('tau0')}")
     print(f"unstable: max_k |x_k| > {DIVERGENCE_FACTOR:g} |x_0| or not finite; Alg. 1 (FF and FB start "
           "there): converged, iterations, projected-gradient residual")
     width = {n: max(16, len(n)) for n in names}
@@ -294,8 +338,13 @@ def cmd_bench_lqr(args) -> int:
     if args.n < 1:
         raise UserError(f"--n: expected a positive state dimension, got {args.n}")
     hessians = LQRSetup.hessians if args.hessian == "both" else (args.hessian,)
+    if not args.tau0 > 0:
+        raise UserError(f"--tau0: expected a positive fraction of the cost, got {args.tau0}")
+    if not 0 <= args.excite <= 1:
+        raise UserError(f"--excite: expected a fraction of the box's half-width in [0, 1], got {args.excite}")
     setup = LQRSetup(n=args.n, eig_range=tuple(lo_hi), seed=args.seed, max_trials=args.max_trials,
-                     alpha0=args.alpha0, hessians=hessians)
+                     alpha0=args.alpha0, hessians=hessians, start=args.start, tau0=args.tau0,
+                     excite=args.excite)
 
     prepare_outputs(args.json, args.plot)   # before minutes of work, not after
     result = run_lqr_bench(setup, s_values, workers_of(args), getattr(args, "scheduler", None))
