@@ -327,20 +327,25 @@ class ArmDiscreteModel:
     def step(self, x, u):
         return self.model.step(x, u, self.dt, self.substeps)
 
-    def rollout(self, x0, U):
-        """Sequential simulation with Python floats (batched NumPy is slow for one state)."""
+    def step_list(self, x: list, u: list) -> list:
+        """`step` on Python floats (lists): the fast path for one state at a time."""
         f = self.model.f_scalar
         h = self.dt / self.substeps
+        for _ in range(self.substeps):
+            k1 = f(x, u)
+            k2 = f([a + 0.5 * h * b for a, b in zip(x, k1)], u)
+            k3 = f([a + 0.5 * h * b for a, b in zip(x, k2)], u)
+            k4 = f([a + h * b for a, b in zip(x, k3)], u)
+            x = [a + h / 6.0 * (b + 2 * c + 2 * d + e) for a, b, c, d, e in zip(x, k1, k2, k3, k4)]
+        return x
+
+    def rollout(self, x0, U):
+        """Sequential simulation with Python floats (batched NumPy is slow for one state)."""
         X = np.empty((len(U) + 1, 6))
         x = [float(v) for v in x0]
         X[0] = x
         for k, u in enumerate(U.tolist()):
-            for _ in range(self.substeps):
-                k1 = f(x, u)
-                k2 = f([a + 0.5 * h * b for a, b in zip(x, k1)], u)
-                k3 = f([a + 0.5 * h * b for a, b in zip(x, k2)], u)
-                k4 = f([a + h * b for a, b in zip(x, k3)], u)
-                x = [a + h / 6.0 * (b + 2 * c + 2 * d + e) for a, b, c, d, e in zip(x, k1, k2, k3, k4)]
+            x = self.step_list(x, u)
             X[k + 1] = x
         return X
 
