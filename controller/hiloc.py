@@ -38,6 +38,15 @@ uncertain parameters are re-identified after every trial from all trials so far
 trajectory. It stops when Algorithm 2's test holds (|dI| <= eps_I |I| and
 sum_k ||du_k|| <= eps_u, on an accepted trial), when alpha falls below alpha_min
 (Theorem 2's alpha* = 0), or when the trial budget is spent.
+
+`replan` (off by default; not the paper's): trials 1..replan are not steps around the
+reference but the model's own optimum (controller.replan: box-DDP on the model learned so
+far, from the reference's applied controls) run with its Riccati feedback around the
+model's predicted states. Accepted, like any trial, only when the measured cost decreases;
+the step policy does not see it (its prediction is no step of the local model). With
+`start = "model"` in the harness, trial 0 is Algorithm 1's optimum on the nominal model,
+whose motion identifies the arm well enough that the replanned trial 1 is in the exact
+model's basin (see controller/replan.py).
 """
 from __future__ import annotations
 
@@ -349,6 +358,9 @@ class HILOCSettings(Settings):
     stop_margin: float = number(0.0, nonneg=True)  # > 0: stop a trial above (1 + it) x reference
     learning: Switch = choice(Switch.AUTO)       # re-identify the model after every trial
     learn_prior: float = number(1.0, positive=True)  # prior std of the uncertain parameters, x nominal scale
+    replan: int = number(0, nonneg=True, integer=True)   # trials 1..replan: the model's optimum (learned so far) with its feedback
+    replan_iter: int = number(30, positive=True, integer=True)   # replan: box-DDP iterations on the model (controller.replan)
+    replan_mu: float = number(0.03, nonneg=True)  # replan: Levenberg-Marquardt term of its feedback gains (0: the DDP's last)
 
     def check(self) -> None:
         if self.alpha0 > self.alpha_max:
@@ -402,6 +414,8 @@ class HILOC:
 
     @property
     def reference(self) -> np.ndarray | None:
+        if self._plan is not None and self._plan_trial == self.trial:
+            return self._plan.X      # the replanned trial's feedback acts on x - X of the model
         return self.X_ref
 
     def __init__(self, problem, model, U0: np.ndarray | None = None,
@@ -434,6 +448,8 @@ class HILOC:
             learner = default_learner(problem, model, self.settings)
         self.learner = learner     # given: used whatever `learning` says
         self.model_reports: list[dict] = []    # per trial, with learning: controller.learning
+        self._plan = None            # with `replan`: controller.replan.Plan of trial _plan_trial
+        self._plan_trial = -1
 
     @property
     def trial(self) -> int:
@@ -446,16 +462,31 @@ class HILOC:
         if self.X_ref is None:
             self._policy = OpenLoop(self.U0)
             return self._policy
-        self._prepare()
         s = self.settings
         # summed every N/20 steps, at most 128: under 1 % of the arm's steps pay the batched
         # evaluation (~30 us, measured p99 of the step 12 -> 41 us when every 25)
         every = max(1, min(128, self.problem.N // 20))
         stop = (StopRule(self.problem, (1.0 + s.stop_margin) * self.cost_ref, every=every)
                 if s.stop_margin > 0 else None)
+        if self._replanning:
+            if self._plan_trial != self.trial:
+                from controller.replan import model_optimum   # it imports this module
+                # from the reference's applied controls: known on resume (a replay of
+                # finished trials), so a resumed session plans what the original did
+                self._plan = model_optimum(self.problem, self.model, self.U_ref, max_iter=s.replan_iter,
+                                           feedback_mu=s.replan_mu)
+                self._plan_trial = self.trial
+            self._policy = self._plan.policy(self.problem, stop)
+            return self._policy
+        self._prepare()
         fb = 1.0 if s.feedback_kind == Feedback.FULL else None
         self._policy = OnlineStep(self.problem, self.sweep, self.X_ref, self.U_ref, self.alpha, stop, fb)
         return self._policy
+
+    @property
+    def _replanning(self) -> bool:
+        """Whether the next trial is a replanned one (`replan`: trials 1..replan)."""
+        return 1 <= self.trial <= self.settings.replan
 
     def _prepare(self):
         """The sweep and the step of the next trial, once per trial (a replayed trial, on
@@ -510,6 +541,8 @@ class HILOC:
             self._learn(X, U)
             self._check_budget()
             return out
+        if self._replanning:
+            return self._finish_replanned(X, U, cost, partial)
         self._prepare()
         k = len(U)
         dU = U - self.U_ref[:k]
@@ -534,6 +567,24 @@ class HILOC:
                     self.sweep = None
             if decision.finish:
                 self._finish(decision.finish)
+        self._learn(X, U)
+        self._check_budget()
+        return out
+
+    def _finish_replanned(self, X, U, cost, partial) -> TrialOutcome:
+        """The replanned trial: accepted when its measured cost is below the reference's; the
+        step policy does not see it (it is no step of the local model along the reference).
+        Needs no plan (a replay on resume calls finish_trial only)."""
+        accepted = cost < self.cost_ref and not partial
+        predicted = (self._plan.cost - self.cost_ref) if self._plan_trial == self.trial else math.nan
+        change = cost - self.cost_ref
+        out = HILOCOutcome(self.trial, cost, 0.0, accepted, float(np.linalg.norm(
+            U - self.U_ref[:len(U)], axis=1).sum()), change, predicted=predicted,
+            ratio=change / predicted if predicted < 0 and not partial else math.nan, mu=self.mu,
+            stopped_at=len(U) - 1 if partial else -1)
+        self.outcomes.append(out)
+        if accepted:
+            self._accept(X, U, cost, np.zeros_like(U))
         self._learn(X, U)
         self._check_budget()
         return out
