@@ -127,3 +127,36 @@ def test_hiloc_started_at_the_models_optimum_runs_ffs_inputs_first(tmp_path):
     assert started[0] == ff[0] and started[0] != zero[0]
     with pytest.raises(ConfigError, match=r"config method\.start: expected one of zero, model"):
         from_dict({"method": {"start": "optimum"}})
+
+
+def test_replanned_trial_1_is_the_learned_models_optimum_with_its_feedback(tmp_path):
+    """`method.replan = 1` after `start = "model"`: trial 1 applies, at every measured state
+    of the log, what the model learned from trial 0's logged data plans (box-DDP from trial
+    0's controls, controller.replan) with its feedback around the model's prediction; the
+    log's dx is measured against that prediction; trial 2 is HIL-OC's step again."""
+    import numpy as np
+
+    from controller.learning import ArmLearner
+    from controller.replan import model_optimum
+    from harness.config import Config
+    from harness.log.analyze import open_log
+    from harness.session import Session
+
+    cfg = Config().with_overrides(task={"T": 0.2}, output={"dir": str(tmp_path), "name": "replan"},
+                                  method={"start": "model", "replan": 1, "max_trials": 3, "stop_margin": 0.5})
+    res = Session(cfg, out=lambda *_: None).run()
+    trials = open_log(res.path).trials()
+    assert [t["complete"] for t in trials] == [True] * 3
+    problem, s = cfg.make_problem(), cfg.method
+    learner = ArmLearner(problem, cfg.make_model(), prior_scale=s.learn_prior)
+    learner.update(trials[0]["X"], trials[0]["U"])
+    assert learner.report()["updated"]
+    plan = model_optimum(problem, learner.model, trials[0]["U"], max_iter=s.replan_iter, feedback_mu=s.replan_mu)
+    policy = plan.policy(problem)
+    st = trials[1]["steps"]
+    st = st[st["final"] == 0]
+    want = np.array([policy(int(j), x) for j, x in zip(st["j"], st["x"])])
+    np.testing.assert_allclose(st["u"], want, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(st["dx"], st["x"] - plan.X[st["j"]], rtol=0, atol=1e-12)
+    assert trials[1]["summary"]["alpha"] == 0.0 and trials[2]["summary"]["alpha"] > 0
+    assert trials[1]["summary"]["cost"] < trials[0]["summary"]["cost"]
