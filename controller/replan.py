@@ -6,10 +6,10 @@ controller.hiloc along the model's own trajectory, then a forward pass *closed l
 the model* (u_j = u_j + alpha h_j + K_j dx_j through the per-step QP, the trajectory
 re-simulated), a backtracking line search on alpha, and a Levenberg-Marquardt term mu on
 the QP Hessian raised when no alpha decreases the cost. The closed-loop forward pass is
-what Algorithm 1's open-loop line search lacks: on the arm, from the nominal optimum on a
-model learned from one trial, Algorithm 1 needed ~40 iterations (and step sizes 1/8-1/4)
-to 0.0044, this ~20 to 0.0034 (measured, predicted costs). Pure computation: arrays in,
-arrays out.
+what Algorithm 1's open-loop line search lacks: on the arm, from the nominal optimum on
+the models learned from the FF trial (ideal and encoder sensing), Algorithm 1 reached
+predicted costs of 0.0042-0.0044 in 40 iterations (steps mostly 1/8-1/4), this
+0.0034-0.0036 in 17-31 (measured). Pure computation: arrays in, arrays out.
 
 `Plan.policy` is the trial it gives: u_j = U_j + du_j, du_j from the QP with the plan's
 Riccati gains (the feedforward h left out: at the optimum it is zero, and short of it
