@@ -419,7 +419,7 @@ class HILOC:
         return self.X_ref
 
     def __init__(self, problem, model, U0: np.ndarray | None = None,
-                 settings: HILOCSettings | None = None, learner=None):
+                 settings: HILOCSettings | None = None, learner=None, planner=None):
         self.problem = problem
         self.model = model
         self.settings = settings or HILOCSettings()
@@ -450,6 +450,10 @@ class HILOC:
         self.model_reports: list[dict] = []    # per trial, with learning: controller.learning
         self._plan = None            # with `replan`: controller.replan.Plan of trial _plan_trial
         self._plan_trial = -1
+        # with `replan`: controller.replan.model_optimum, given (that module builds on this one)
+        if self.settings.replan and planner is None:
+            raise ValueError("replan: expected a planner (controller.replan.model_optimum)")
+        self.planner = planner
 
     @property
     def trial(self) -> int:
@@ -470,10 +474,9 @@ class HILOC:
                 if s.stop_margin > 0 else None)
         if self._replanning:
             if self._plan_trial != self.trial:
-                from controller.replan import model_optimum   # it imports this module
                 # from the reference's applied controls: known on resume (a replay of
                 # finished trials), so a resumed session plans what the original did
-                self._plan = model_optimum(self.problem, self.model, self.U_ref, max_iter=s.replan_iter,
+                self._plan = self.planner(self.problem, self.model, self.U_ref, max_iter=s.replan_iter,
                                            feedback_mu=s.replan_mu)
                 self._plan_trial = self.trial
             self._policy = self._plan.policy(self.problem, stop)

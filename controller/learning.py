@@ -56,6 +56,11 @@ V_C_POINTS = 9
 # scale) and how well the data must know them for the estimate to count as identified
 INERTIAL = ("D11", "D22", "D33", "sx2", "sx3")
 TRUST_REL_STD = 0.10
+# A trial whose joints all stay within this range carries no usable excitation: a u = 0
+# trial from where homing or a reset left the arm (a few counts off x0, drifting back on the
+# cables) fitted sx2 = -0.11 +- 0.004 (true +0.11) and the next trial cost 46x its
+# reference; 20 encoder counts, far above homing's tolerance, far below a task's motion.
+MIN_EXCURSION = 20 * 2 * math.pi / 4096
 
 
 # ---- the arm --------------------------------------------------------------------------
@@ -183,9 +188,10 @@ class ArmLearner:
         self._report: dict = {}
 
     def regressors(self, X: np.ndarray, U: np.ndarray):
-        """Per v_c of the grid, (Y (M, 3, 16), u (M, 3)) from one trial's measured angles."""
+        """Per v_c of the grid, (Y (M, 3, 16), u (M, 3)) from one trial's measured angles;
+        None for a trial too short or that did not move the arm (MIN_EXCURSION)."""
         q = np.asarray(X, float)[:, :3]
-        if len(U) < 200:
+        if len(U) < 200 or not np.ptp(q, axis=0).max() >= MIN_EXCURSION:
             return None
         fc = self.cutoff if self.cutoff is not None else auto_cutoff(noise_level(q))
         qs, qd, qdd = derivatives(q, self.dt, fc)
@@ -210,7 +216,8 @@ class ArmLearner:
         data = self.regressors(X, U)
         self.trials += 1
         if data is None:
-            self._report = self._make_report(None)
+            self._report = {**self._make_report(None),
+                            "skipped": f"trial {self.trials - 1}: too short, or no joint moved {MIN_EXCURSION:.3g} rad"}
             return
         for i, (Y, u) in enumerate(data):
             for r in range(3):

@@ -27,6 +27,7 @@ import numpy as np
 
 from controller.baselines import FB, FF, RTIMPC, Alg1Result, algorithm1
 from controller.hiloc import HILOC
+from controller.replan import model_optimum
 from controller.sweep import Linearization
 from plants.errors import UserError
 
@@ -87,7 +88,7 @@ def alg1_cached(config, problem, model, cache_dir: Path):
 
 def _hiloc(config, problem, model, cache_dir):
     U0 = alg1_cached(config, problem, model, cache_dir).U if config.method.start == "model" else None
-    return HILOC(problem, model, U0, settings=config.hiloc_settings())
+    return HILOC(problem, model, U0, settings=config.hiloc_settings(), planner=model_optimum)
 
 
 def _ff(config, problem, model, cache_dir):

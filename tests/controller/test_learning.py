@@ -109,7 +109,8 @@ def test_without_excitation_the_learner_keeps_the_prior():
     learner = nominal_learner()
     X = np.tile(np.array(X0), (1001, 1))
     learner.update(X, np.zeros((1000, 3)))       # the u = 0 trial: the arm never moves
-    np.testing.assert_allclose(learner.theta[:7], theta_of(ArmModel(NOMINAL))[:7], rtol=1e-6)
+    assert learner.model is learner.prior_model and not learner.report()["updated"]
+    assert learner.params == NOMINAL
 
 
 # ---- the cLQR's [Ad Bd] ----------------------------------------------------------------------
@@ -208,8 +209,8 @@ def test_an_estimate_no_sweep_could_use_is_not_taken():
     of handing the sweep one that blows up, saying why."""
     rng = np.random.default_rng(3)
     stiff = TRUE.with_values(b1=5.0, b2=5.0, b3=5.0)
-    t = np.arange(1000) * DT
-    U = 0.15 * np.sin(2 * np.pi * rng.uniform(0.5, 2.0, 3) * t[:, None])
+    t = np.arange(3000) * DT     # slow: at b = 5 the arm must still move (MIN_EXCURSION)
+    U = 0.15 * np.sin(2 * np.pi * rng.uniform(0.1, 0.2, 3) * t[:, None])
     X = ArmDiscreteModel(ArmModel(stiff), DT, substeps=50).rollout(np.array(X0), U)
     learner = nominal_learner()
     prior = learner.model
@@ -243,3 +244,20 @@ def test_the_learner_says_how_far_it_trusts_its_estimate(arm_trials, tmp_path):
     assert params_file_warning(tmp_path / "full.json") == ""
     assert "the learner did not identify this model" in params_file_warning(tmp_path / "short.json")
     assert not nominal_learner().trust()["identified"]     # no trial yet: nothing to trust
+
+
+def test_a_trial_that_barely_moves_the_arm_leaves_the_model_alone(arm_trials):
+    """A u = 0 trial from where a reset or homing left the arm (2 counts off q0, 0.01 rad/s)
+    is settling on the cables and friction, not excitation: it fitted sx2 = -0.11 (true
+    +0.11) with a std of 4 %. It is skipped, and said; a trial that moves is still used."""
+    plant = ArmDiscreteModel(ArmModel(TRUE), DT)
+    x0 = np.array(X0) + np.r_[2 * COUNT, -2 * COUNT, 2 * COUNT, 0.01, -0.01, 0.01]
+    U = np.zeros((4000, 3))
+    X = plant.rollout(x0, U)
+    assert 0 < np.ptp(X[:, :3], axis=0).max() < 20 * COUNT
+    learner = nominal_learner()
+    learner.update(X, U)
+    assert learner.model is learner.prior_model
+    assert "no joint moved" in learner.report()["skipped"]
+    learner.update(*arm_trials[0])
+    assert learner.report()["updated"] and learner.model is not learner.prior_model

@@ -70,7 +70,7 @@ def test_replanned_trial_is_the_models_optimum_run_on_the_plant():
     Ad, Bd = fam.true.discretize(prob.dt)
     _, I_opt, _ = solve_lqr_direct(prob, Ad, Bd)
     plant = LTIPlant(fam.true, prob.dt, prob.x0)
-    h = HILOC(prob, model, settings=HILOCSettings(alpha_policy="trust", learning="off", replan=1, max_trials=3))
+    h = HILOC(prob, model, settings=HILOCSettings(alpha_policy="trust", learning="off", replan=1, max_trials=3), planner=model_optimum)
     _trial(h, plant, prob)
     pol = h.next_policy()
     assert h.reference is h._plan.X and h.trial == 1
@@ -86,7 +86,7 @@ def test_replan_uses_the_model_learned_from_trial_0_and_a_worse_trial_is_rejecte
     fam, prob, model = lqr(n=3, s=0.4, seed=2)
     plant = LTIPlant(fam.true, prob.dt, prob.x0)
     s = HILOCSettings(alpha_policy="trust", learning="on", replan=1, max_trials=4)
-    h = HILOC(prob, model, settings=s)
+    h = HILOC(prob, model, settings=s, planner=model_optimum)
     X0, U0, first = _trial(h, plant, prob)
     assert h.model is not model        # learned from trial 0
     pol = h.next_policy()
@@ -114,13 +114,19 @@ def test_a_resumed_session_plans_what_the_original_did(learning):
     fam, prob, model = lqr(n=3, s=0.4, seed=3)
     plant = LTIPlant(fam.true, prob.dt, prob.x0)
     s = HILOCSettings(alpha_policy="trust", learning=learning, replan=2, max_trials=5)
-    h = HILOC(prob, model, settings=s)
+    h = HILOC(prob, model, settings=s, planner=model_optimum)
     trials = [_trial(h, plant, prob)[:2] for _ in range(2)]
     h.next_policy()
-    again = HILOC(prob, model, settings=s)
+    again = HILOC(prob, model, settings=s, planner=model_optimum)
     for X, U in trials:
         again.finish_trial(X, U)
     again.next_policy()
     assert again.trial == h.trial == 2
     np.testing.assert_array_equal(again._plan.U, h._plan.U)
     np.testing.assert_array_equal(again._plan.sweep.K, h._plan.sweep.K)
+
+
+def test_replan_without_a_planner_is_a_clear_error():
+    _, prob, model = lqr()
+    with pytest.raises(ValueError, match=r"replan: expected a planner \(controller\.replan\.model_optimum\)"):
+        HILOC(prob, model, settings=HILOCSettings(alpha_policy="trust", learning="off", replan=1))
