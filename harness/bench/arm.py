@@ -79,12 +79,17 @@ def _run(cfg: Config) -> dict:
     return out
 
 
-# The HIL-OC columns: the paper's rule (with the arm's h_floor/coupling/alpha0 of [method]),
-# the trust-region step, and the trust-region step with the model learned between trials.
+# The HIL-OC rows: the paper's rule (with the arm's h_floor/coupling/alpha0 of [method]),
+# the trust-region step, and the trust-region step with the model learned between trials,
+# from u = 0 and from the model's optimum.
 HILOC_VARIANTS = {
     "HIL-OC (paper)": {"alpha_policy": "paper", "learning": "off"},
     "HIL-OC": {"alpha_policy": "trust", "learning": "off", "mu0": 0.3, "stop_margin": 0.5},
     "HIL-OC + learning": {"alpha_policy": "trust", "learning": "on", "mu0": 0.3, "stop_margin": 0.5},
+    # trial 0 at the model's optimum (FF's inputs), trial 1 the optimum of the model learned
+    # from it with its feedback (controller.replan), then HIL-OC with learning
+    "HIL-OC + learning, from FF, replanned": {"alpha_policy": "trust", "learning": "on", "mu0": 0.3,
+                                              "stop_margin": 0.5, "start": "model", "replan": 1},
 }
 
 
@@ -270,7 +275,8 @@ def plot_trials(result: dict, path: str) -> None:
 
     cols = list(result["columns"])
     fig, axes = plt.subplots(1, len(cols), figsize=(6.5 * len(cols), 4.5), squeeze=False, sharey=True)
-    colors = {"HIL-OC (paper)": "tab:gray", "HIL-OC": "tab:blue", "HIL-OC + learning": "tab:red"}
+    colors = {"HIL-OC (paper)": "tab:gray", "HIL-OC": "tab:blue", "HIL-OC + learning": "tab:red",
+              "HIL-OC + learning, from FF, replanned": "tab:green"}
     for ax, c in zip(axes[0], cols):
         col = result["columns"][c]
         for label in (k for k in col if k in HILOC_VARIANTS):
