@@ -143,7 +143,7 @@ class PlantSettings(Settings):
 
     fmu: str = text("")                              # the plant FMU's path ("": the bundled one, built on first use)
     params: dict = table(check_arm_overrides)        # the true arm's parameter overrides of TRUE, NAME = value (SI)
-    encoder_noise: float = number(0.0, nonneg=True)   # counts, std of white noise on each encoder reading
+    encoder_noise: float = number(0.0, nonneg=True)   # rad, std of white angle noise on each encoder reading (before the 12-bit rounding)
     seed: int = number(0, nonneg=True, integer=True)  # of the encoder noise and the start error
     start_error: float = number(0.0, nonneg=True)     # counts: a bench reset lands up to this far from q0 per
                                                       # joint (uniform, each reset), as homing leaves a robot
