@@ -71,6 +71,7 @@ def _run(cfg: Config) -> dict:
            "trials": len(rows), "per_trial": [(r["cost"], r["cost_true"], r["accepted"], r["alpha"]) for r in rows]}
     X = _truth_states(log, best["trial"])
     out["q_end"] = X[-1, :3].tolist() if X is not None else None
+    out["q_path"] = X[::PATH_EVERY, :3].tolist() if X is not None else None
     out["growth"] = growth(X) if X is not None else float("nan")
     out["unstable"] = bool(X is not None and diverged(X))
     phases = _phase_stats(getattr(session.method, "policy", None))
@@ -97,12 +98,20 @@ def _slug(label: str) -> str:
     return "".join(c if c.isalnum() else "-" for c in label.lower().replace("+", "plus")).strip("-").replace("--", "-")
 
 
-def fold(q_end) -> str:
-    """The basin a trajectory ended in, by the signs of the elbow and wrist angles at T (the
-    same end-effector path can be reached folded either way)."""
-    if q_end is None:
-        return "?"
-    return " ".join(f"q{i + 1}{'+' if q_end[i] >= 0 else '-'}" for i in (1, 2))
+PATH_EVERY = 20     # steps between the joint-path samples kept for the basin
+
+
+def path_distance(path, exact) -> float:
+    """The basin, as the RMS over time of the joint-space distance [rad] between a method's
+    best trial and the exact model's optimum (the "ideal" row), both the FMU's own states:
+    near 0 in the optimum's basin. The end pose does not tell (the same end-effector target
+    is reached folded either way), and the cost alone does not either (two basins here
+    cost 0.0041 and 0.0042, a third 0.0127)."""
+    if path is None or exact is None:
+        return float("nan")
+    import numpy as np
+    d = np.asarray(path, float) - np.asarray(exact, float)
+    return float(np.sqrt(np.mean(np.sum(d ** 2, axis=1))))
 
 
 def start_label(label: str, counts: float, velocity: float) -> str:
@@ -160,12 +169,11 @@ def run(out: Path, trials: int, sensings: list[str], rti: bool, base: Config | N
         ff = col["FF"]["cost_true"]
         u0 = col["HIL-OC"]["per_trial"][0][1] if "HIL-OC" in col else float("nan")  # u = 0, true
         result.setdefault("u0_cost_true", {})[sensing] = u0
-        exact = fold(col["ideal"].get("q_end"))
+        exact = col["ideal"].get("q_path")
         for label, v in col.items():
             v["pct_of_ff"] = v["cost_true"] / ff * 100
             v["pct_of_u0"] = v["cost_true"] / u0 * 100
-            v["basin"] = fold(v.get("q_end"))
-            v["exact_basin"] = v["basin"] == exact
+            v["path_to_exact_rad"] = path_distance(v.get("q_path"), exact)
             if label in hiloc_rows:
                 v.update(trial_stats(v["per_trial"], u0))
         result["columns"][sensing] = col
@@ -195,16 +203,17 @@ def print_table(result: dict) -> None:
     print()
     print("per method and column: the trial at which the true cost is 90 % below the u = 0 trial's "
           "(trials counted from 1, the first included), the worst trial over its reference, and the "
-          "basin (signs of q2, q3 at T; * = the exact model's optimum's)")
+          "basin: the RMS joint distance of the best trial's path from the exact model's optimum's")
     for c in cols:
         col = result["columns"][c]
+        width = max(map(len, col))
         print(f"  {c}:")
         for label, v in col.items():
             t90 = v.get("trials_to_90pct")
             worst = v.get("worst_over_reference")
-            print(f"    {label:<50} {v['pct_of_ff']:8.3g} % FF {v['pct_of_u0']:8.3g} % u0  "
+            print(f"    {label:<{width}} {v['pct_of_ff']:8.3g} % FF {v['pct_of_u0']:8.3g} % u0  "
                   f"90 % at {t90 if t90 else '-':>3}  worst {f'{worst:5.2f}x' if worst is not None else '    -'}  "
-                  f"{v['basin']}{'*' if v['exact_basin'] else ' '}")
+                  f"path {v['path_to_exact_rad']:.3f} rad from the optimum's")
     e, ev = result.get("start_error", 0.0), result.get("start_velocity", 0.0)
     if e or ev:
         print()
