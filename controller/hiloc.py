@@ -290,11 +290,27 @@ class OnlineStep:
         self.rule = stop
         self.stop = False          # the runner may end the trial after this step
         self.stopped_at: int | None = None
+        n, m = self.xref.shape[1], self.uref.shape[1]
+        if n * m <= SCALAR_MAX:
+            # the arm's step in Python floats, as one affine map of the measured state:
+            # u = U_j + du, du = -Hinv_j (aK_j (x - xref_j) + ah_j) = G_j x + c_j while inside
+            # the box; eight small numpy calls cost more (measured alone 7.9 -> see `hil
+            # bench session`), and in a session numpy's code is cold after the wire's Python
+            G = -np.einsum("kab,kbc->kac", self.Hinv, self.aK)
+            e = self.uref + np.einsum("kab,kb->ka", -self.Hinv, self.ah) - np.einsum("kab,kb->ka", G, self.xref)
+            self._affine = _affine(n, m)
+            self._steps = list(zip(G.reshape(self.N, -1).tolist(), e.tolist()))
+            self._u_box = list(zip(np.asarray(problem.lo, float).tolist(), np.asarray(problem.hi, float).tolist()))
+            self._rows = self.uref.tolist()     # u per step (U where no step ran)
+            self.__class__ = _ScalarOnlineStep
 
     def __call__(self, j: int, x: np.ndarray) -> np.ndarray:
         if not 0 <= j < self.N:
             raise ValueError(f"time step: expected 0 <= j < {self.N}, got {j}")
-        dx = x - self.xref[j]
+        try:
+            dx = x - self.xref[j]
+        except ValueError:
+            raise ValueError(f"measured state at step {j}: expected {self.xref.shape[1]} values, got {x}") from None
         s = dx @ dx
         if not s < math.inf:  # NaN or infinity in the measured state (one cheap test)
             raise ValueError(f"measured state at step {j}: expected finite values, got {x}")
@@ -307,6 +323,62 @@ class OnlineStep:
                 break
         self.dU[j] = du
         u = self.uref[j] + du
+        if self.rule is not None and not self.stop and self.rule.record(j, x, u):
+            self.stop, self.stopped_at = True, j
+        return u
+
+
+SCALAR_MAX = 32    # n m at most: OnlineStep in Python floats (the arm: 6 x 3)
+
+
+def _affine(n: int, m: int):
+    """f(x, G, e) = G x + e for a list x of n floats, G flat (m n), e (m), as one unrolled
+    Python expression (compiled once per size): no loop, no call per product."""
+    key = (n, m)
+    if key not in _AFFINE:
+        rows = [" + ".join(f"G[{a * n + b}] * x{b}" for b in range(n)) + f" + e[{a}]" for a in range(m)]
+        src = (f"def f(x, G, e):\n    {', '.join(f'x{b}' for b in range(n))}, = x\n"
+               f"    return [{', '.join(rows)}]\n")
+        scope: dict = {}
+        exec(compile(src, f"<affine {n}x{m}>", "exec"), scope)
+        _AFFINE[key] = scope["f"]
+    return _AFFINE[key]
+
+
+_AFFINE: dict = {}
+
+
+class _ScalarOnlineStep(OnlineStep):
+    """OnlineStep.__call__ in Python floats for small n m (see OnlineStep.__init__): the
+    same step, rounded differently (1e-17); the controls kept as rows, the updates handed
+    out as an array (u - U)."""
+
+    @property
+    def updates(self) -> np.ndarray:
+        return np.array(self._rows, float) - self.uref
+
+    dU = updates
+
+    def __call__(self, j: int, x) -> np.ndarray:
+        if not 0 <= j < self.N:
+            raise ValueError(f"time step: expected 0 <= j < {self.N}, got {j}")
+        G, e = self._steps[j]
+        try:
+            u = self._affine(x.tolist() if type(x) is np.ndarray else x, G, e)
+        except ValueError:
+            raise ValueError(f"measured state at step {j}: expected {self.xref.shape[1]} values, got {x}") from None
+        if not math.isfinite(sum(u)):
+            raise ValueError(f"measured state at step {j}: expected finite values, got {x}")
+        for v, (lo, hi) in zip(u, self._u_box):
+            if not lo <= v <= hi:      # a bound is active: the QP decides
+                dx = np.asarray(x, float) - self.xref[j]
+                du = self.qp.solve(self.H[j], self.aK[j] @ dx + self.ah[j], self.lb[j], self.ub[j])
+                u = self.uref[j] + du
+                self._rows[j] = u.tolist()
+                break
+        else:
+            self._rows[j] = u
+            u = np.array(u)
         if self.rule is not None and not self.stop and self.rule.record(j, x, u):
             self.stop, self.stopped_at = True, j
         return u

@@ -311,10 +311,14 @@ def test_in_process_runner_drives_the_arm_fmu():
     assert all(np.all(np.abs(U) <= 0.2) for _, U, _ in trials)
 
 
+@pytest.mark.parametrize("scalar", [True, False])      # Python floats (small n m) or numpy
 @pytest.mark.parametrize("scale", [0.0, 0.05, 3.0])   # none, some, most bounds active
-def test_the_online_step_is_the_exact_qp_solution_active_bounds_or_not(scale):
+def test_the_online_step_is_the_exact_qp_solution_active_bounds_or_not(scale, scalar, monkeypatch):
     """OnlineStep answers from the unconstrained step when it is inside the box and from
-    the QP otherwise: either way the box QP's exact minimiser (piqp)."""
+    the QP otherwise: either way the box QP's exact minimiser (piqp), and the updates it
+    hands out are the steps it took."""
+    import controller.hiloc as hiloc
+    monkeypatch.setattr(hiloc, "SCALAR_MAX", 10 ** 6 if scalar else 0)
     rng = np.random.default_rng(11)
     _, prob, _ = small_lqr()
     N, m, n = prob.N, prob.m, prob.n
@@ -324,13 +328,48 @@ def test_the_online_step_is_the_exact_qp_solution_active_bounds_or_not(scale):
     X = rng.standard_normal((N + 1, n))
     U = 0.5 * rng.uniform(prob.lo, prob.hi, size=(N, m))
     step = OnlineStep(prob, sweep, X, U, 0.7)
+    assert (type(step).__name__ == "_ScalarOnlineStep") == scalar
     active = 0
+    applied = np.zeros((N, m))
     for j in range(N):
         x = X[j] + scale * rng.standard_normal(n)
-        du = step(j, x) - U[j]
+        du = applied[j] = step(j, x) - U[j]
         f = 0.7 * (sweep.K[j] @ (x - X[j]) + sweep.h[j])
         ref = piqp_box(sweep.H[j], f, prob.lo - U[j], prob.hi - U[j])
         np.testing.assert_allclose(du, ref, atol=1e-7)
         active += bool(np.any(np.isclose(du, prob.lo - U[j]) | np.isclose(du, prob.hi - U[j])))
+    np.testing.assert_allclose(step.updates, applied, atol=1e-14)
     if scale >= 3.0:
         assert active > N // 2
+    with pytest.raises(ValueError, match=r"measured state at step 0: expected .*finite values"):
+        step(0, np.full(n, np.nan))
+    with pytest.raises(ValueError, match="measured state at step 1: expected"):
+        step(1, np.zeros(n + 1))
+
+
+def test_a_session_with_the_python_float_step_sends_the_same_frames_as_with_numpy(tmp_path, monkeypatch):
+    """The arm's online step in Python floats (controller.hiloc._ScalarOnlineStep) rounds
+    differently from the numpy one (1e-17): the torques on the wire are per-mille counts, so
+    a session sends the same setpoint frames, measures the same states and costs."""
+    import controller.hiloc as hiloc
+    from harness.config import Config
+    from harness.log.analyze import open_log
+    from harness.session import Session
+
+    def run(name, scalar_max):
+        monkeypatch.setattr(hiloc, "SCALAR_MAX", scalar_max)
+        cfg = Config().with_overrides(task={"T": 0.5}, method={"max_trials": 4},
+                                      output={"dir": str(tmp_path), "name": name})
+        log = open_log(Session(cfg, out=lambda *_: None).run().path)
+        hot = [(f["id"][m], f["data"][m]) for f in log.iter_frames()
+               for m in [np.isin(f["id"], (0x80, 0x181, 0x182, 0x183, 0x191, 0x192, 0x193, 0x201, 0x202, 0x203))]]
+        return [t["summary"]["cost"] for t in log.trials()], hot, log.steps
+
+    costs_np, hot_np, steps_np = run("numpy", 0)
+    costs_py, hot_py, steps_py = run("python", hiloc.SCALAR_MAX)
+    assert costs_py == costs_np and len(costs_py) == 4
+    assert len(hot_py) == len(hot_np) and sum(len(i) for i, _ in hot_py) > 4 * 500 * 10
+    for (ia, da), (ib, db) in zip(hot_np, hot_py):
+        assert np.array_equal(ia, ib) and np.array_equal(da, db)
+    du = max(np.abs(steps_np[t]["du"] - steps_py[t]["du"]).max() for t in steps_np)
+    assert du < 1e-14
