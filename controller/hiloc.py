@@ -61,7 +61,7 @@ from controller import sweep_kernel
 from controller.boxqp import BoxQP, make_pd
 from controller.learning import default_learner
 from controller.method import Hessian, TrialOutcome
-from controller.step_policy import AlphaPolicy, Report, StopRule, make_policy
+from controller.step_policy import TAU0, AlphaPolicy, Report, StopRule, make_policy
 from controller.sweep import Linearization, SweepData, floor_eigenvalues
 from plants.fields import Settings, SettingError, choice, flag, number
 
@@ -430,11 +430,14 @@ class HILOCSettings(Settings):
     stop_margin: float = number(0.0, nonneg=True)  # > 0: stop a trial above (1 + it) x reference
     learning: Switch = choice(Switch.AUTO)       # re-identify the model after every trial
     learn_prior: float = number(1.0, positive=True)  # prior std of the uncertain parameters, x nominal scale
+    tau0: float = number(TAU0, positive=True)    # trust: the first cap on the decrease a sweep may expect, x the cost
     replan: int = number(0, nonneg=True, integer=True)   # trials 1..replan: the model's optimum (learned so far) with its feedback
     replan_iter: int = number(30, positive=True, integer=True)   # replan: box-DDP iterations on the model (controller.replan)
     replan_mu: float = number(0.03, nonneg=True)  # replan: Levenberg-Marquardt term of its feedback gains (0: the DDP's last)
 
     def check(self) -> None:
+        if self.tau0 != TAU0 and self.alpha_policy != AlphaPolicy.TRUST:
+            raise SettingError("tau0", 'only the trust policy caps the expected decrease (alpha_policy = "trust")')
         if self.alpha0 > self.alpha_max:
             raise SettingError("alpha0", f"expected at most alpha_max = {self.alpha_max}, "
                                f"got {self.alpha0}")
@@ -491,7 +494,7 @@ class HILOC:
         return self.X_ref
 
     def __init__(self, problem, model, U0: np.ndarray | None = None,
-                 settings: HILOCSettings | None = None, learner=None, planner=None):
+                 settings: HILOCSettings | None = None, learner=None, planner=None, first=None):
         self.problem = problem
         self.model = model
         self.settings = settings or HILOCSettings()
@@ -501,6 +504,9 @@ class HILOC:
         if np.any(U0 < problem.lo) or np.any(U0 > problem.hi):
             raise ValueError("U0: expected a feasible control (inside the box)")
         self.U0 = U0
+        # `first`: a factory of trial 0's policy instead of U0 open loop (controller.start):
+        # Algorithm 2 takes any feasible u^0, the measured trial becomes the reference
+        self.first = first
         self.step_policy = make_policy(self.settings)
         self.alpha, self.mu = self.step_policy.alpha, self.step_policy.mu
         self.X_ref: np.ndarray | None = None
@@ -536,7 +542,7 @@ class HILOC:
         if self.done:
             raise RuntimeError(f"HIL-OC has finished ({self.reason})")
         if self.X_ref is None:
-            self._policy = OpenLoop(self.U0)
+            self._policy = self.first() if self.first is not None else OpenLoop(self.U0)
             return self._policy
         s = self.settings
         # summed every N/20 steps, at most 128: under 1 % of the arm's steps pay the batched

@@ -12,19 +12,16 @@ deterministic plant).
 - `excitation`: a deterministic random sequence (+-amplitude x the box's half-width per
   control and step), and `add_inside_box`: base + e, or base - e where base + e leaves
   the box, so the excitation keeps its size wherever the base is inside the box.
-- `StartedHILOC`: HILOC (unchanged) whose first trial runs `first` (a factory of the
-  trial's policy) instead of u^0 open loop; `tau0` the trust policy's first cap on the
-  decrease the Riccati pass may expect, as a fraction of the reference's cost (the policy's
-  own TAU0 = 0.25 when None). tau0 = 1 caps only a prediction that cannot be true: the
-  cost is nonnegative, a step cannot remove more than all of it.
+- HILOC's `first` (a factory of trial 0's policy) runs such a policy; its setting `tau0`
+  is the trust policy's first cap on the decrease the Riccati pass may expect, as a
+  fraction of the reference's cost (0.25 by default). tau0 = 1 caps only a prediction that
+  cannot be true: the cost is nonnegative, a step cannot remove more than all of it.
 
 Pure computation: arrays in, arrays out; the harness wires the policies.
 """
 from __future__ import annotations
 
 import numpy as np
-
-from controller.hiloc import HILOC
 
 
 def excitation(problem, amplitude: float, seed: int = 0) -> np.ndarray:
@@ -64,23 +61,3 @@ class Excited:
 
     def __call__(self, j: int, x: np.ndarray) -> np.ndarray:
         return add_inside_box(np.asarray(self.base(j, x), float), self.E[j], self.lo, self.hi)
-
-
-class StartedHILOC(HILOC):
-    """HILOC whose first trial runs `first()` (module docstring). `first` None: u^0 open loop."""
-
-    def __init__(self, problem, model, first=None, tau0: float | None = None, **kw):
-        super().__init__(problem, model, **kw)
-        if tau0 is not None:
-            if not 0.0 < tau0:
-                raise ValueError(f"tau0: expected a positive fraction of the cost, got {tau0}")
-            if not hasattr(self.step_policy, "tau"):
-                raise ValueError("tau0: only the trust policy caps the expected decrease")
-            self.step_policy.tau = float(tau0)
-        self.first = first
-
-    def next_policy(self):
-        if self.X_ref is None and self.first is not None and not self.done:
-            self._policy = self.first()
-            return self._policy
-        return super().next_policy()

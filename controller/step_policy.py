@@ -121,7 +121,7 @@ class TrustPolicy:
         s = self.s = settings
         # alpha0 is the paper rule's: here the expected-decrease cap sizes the first steps
         self.alpha, self.mu = s.alpha_max, s.mu0
-        self.tau = TAU0
+        self.tau = s.tau0
         self._capped = False
 
     def cap(self, expected: tuple[float, float], reference: float) -> float:

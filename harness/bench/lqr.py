@@ -15,9 +15,9 @@ import numpy as np
 
 from controller.baselines import FB, FF, LinearMPC, LinearMPCPolicy, algorithm1
 from controller.direct import solve_lqr_direct
-from controller.hiloc import HILOCSettings, OnlineStep, OpenLoop, offline_sweep
+from controller.hiloc import HILOC, HILOCSettings, OnlineStep, OpenLoop, offline_sweep
 from controller.learning import LinearLearner
-from controller.start import Excited, StartedHILOC, excitation
+from controller.start import Excited, excitation
 from controller.method import Hessian
 from controller.problem import ArmDiscreteModel, ArmReachProblem, LinearModel, LQRProblem
 from harness.bench.arm import trials_plot_path
@@ -90,7 +90,6 @@ class Variant:
     settings: HILOCSettings
     learner: object = None
     first: object = None        # the first trial's policy factory (None: u = 0 open loop)
-    tau0: float | None = None
 
 
 def hiloc_variants(setup: LQRSetup, prob, model, sol=None) -> list[Variant]:
@@ -121,10 +120,10 @@ def hiloc_variants(setup: LQRSetup, prob, model, sol=None) -> list[Variant]:
         excited = lambda: Excited(base() if base else OpenLoop(zero), prob, E)  # noqa: E731
     else:
         excited = base
-    trust = HILOCSettings(alpha_policy="trust", learning="off", max_trials=setup.max_trials)
-    out.append(Variant("HIL-OC", trust, None, base, setup.tau0))
-    out.append(Variant("HIL-OC + learning", trust, LinearLearner(prob, model, rebuild=setup.controller),
-                       excited, setup.tau0))
+    trust = HILOCSettings(alpha_policy="trust", learning="off", max_trials=setup.max_trials,
+                          **({} if setup.tau0 is None else {"tau0": setup.tau0}))
+    out.append(Variant("HIL-OC", trust, None, base))
+    out.append(Variant("HIL-OC + learning", trust, LinearLearner(prob, model, rebuild=setup.controller), excited))
     return out
 
 
@@ -155,7 +154,7 @@ def lqr_point(args: tuple[LQRSetup, float, float]) -> dict:
         record(method.name, run_method(method, plant, prob)[-1])
     for v in hiloc_variants(setup, prob, model, sol):
         name = v.name
-        h = StartedHILOC(prob, model, first=v.first, tau0=v.tau0, settings=v.settings, learner=v.learner)
+        h = HILOC(prob, model, settings=v.settings, learner=v.learner, first=v.first)
         trials = run_method(h, plant, prob)
         costs = [truth.cost(X, U) for X, U, _ in trials]
 

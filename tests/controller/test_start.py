@@ -4,6 +4,7 @@ solved optimum I_opt for the trials it takes (the first trial counted as 1)."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ from controller.baselines import FB, algorithm1
 from controller.direct import solve_lqr_direct
 from controller.hiloc import HILOC, HILOCSettings, OpenLoop
 from controller.learning import LinearLearner
-from controller.start import Excited, StartedHILOC, add_inside_box, excitation
+from controller.start import Excited, add_inside_box, excitation
 from harness.bench.lqr import LQRSetup, lqr_point
 from harness.inprocess import LTIPlant, run_method, simulate_trial
 
@@ -89,9 +90,9 @@ def test_learning_from_an_excited_first_trial_is_within_0_05_pct_in_two_trials(s
     setup, fam, truth, prob, model, I_opt = case(seed, 0.5)
     sol = algorithm1(prob, model)
     E = excitation(prob, 0.25, seed=0)
-    h = StartedHILOC(prob, model, first=lambda: Excited(FB(prob, sol).next_policy(), prob, E), tau0=1.0,
-                     settings=HILOCSettings(alpha_policy="trust", learning="off", max_trials=3),
-                     learner=LinearLearner(prob, model, rebuild=setup.controller))
+    h = HILOC(prob, model, first=lambda: Excited(FB(prob, sol).next_policy(), prob, E),
+              settings=HILOCSettings(alpha_policy="trust", learning="off", max_trials=3, tau0=1.0),
+              learner=LinearLearner(prob, model, rebuild=setup.controller))
     trials = run_method(h, LTIPlant(fam.true, prob.dt, prob.x0), prob)
     assert trials_to(truth, trials, I_opt, 5e-4) <= 2
     # at the true optimum, not near it: measured |eps| <= 2e-9 on seeds 0, 3, 8; FB's
@@ -108,7 +109,7 @@ def test_hiloc_alone_from_the_models_closed_loop_is_within_0_5_pct_in_ten_trials
     setup, fam, truth, prob, model, I_opt = case(seed, 0.5)
     sol = algorithm1(prob, model)
     settings = HILOCSettings(alpha_policy="trust", learning="off", max_trials=10)
-    h = StartedHILOC(prob, model, first=FB(prob, sol).next_policy, tau0=1.0, settings=settings)
+    h = HILOC(prob, model, first=FB(prob, sol).next_policy, settings=replace(settings, tau0=1.0))
     trials = run_method(h, LTIPlant(fam.true, prob.dt, prob.x0), prob)
     t = trials_to(truth, trials, I_opt, 5e-3)
     # target 10; measured 5-6 on seeds 0-10 (7-10 with the policy's own first cap 0.25)
@@ -123,18 +124,18 @@ def test_without_a_first_policy_it_is_hiloc_unchanged():
     _, fam, _, prob, model, _ = case(4, 0.3, n=8)
     for settings in (HILOCSettings(max_trials=6), HILOCSettings(alpha_policy="trust", learning="off", max_trials=6)):
         a = run_method(HILOC(prob, model, settings=settings), LTIPlant(fam.true, prob.dt, prob.x0), prob)
-        b = run_method(StartedHILOC(prob, model, settings=settings), LTIPlant(fam.true, prob.dt, prob.x0), prob)
+        b = run_method(HILOC(prob, model, settings=settings, first=None), LTIPlant(fam.true, prob.dt, prob.x0), prob)
         assert len(a) == len(b)
         for (Xa, Ua, oa), (Xb, Ub, ob) in zip(a, b):
             np.testing.assert_array_equal(Xa, Xb)
             np.testing.assert_array_equal(Ua, Ub)
             assert oa == ob
     U0 = np.full((prob.N, prob.m), 0.3)
-    h = StartedHILOC(prob, model, first=lambda: OpenLoop(U0), settings=HILOCSettings(max_trials=2))
+    h = HILOC(prob, model, first=lambda: OpenLoop(U0), settings=HILOCSettings(max_trials=2))
     run_method(h, LTIPlant(fam.true, prob.dt, prob.x0), prob)
     np.testing.assert_array_equal(h.outcomes[0].cost, prob.cost(fam.true.simulate(prob.x0, U0, prob.dt), U0))
     with pytest.raises(ValueError, match="trust policy"):
-        StartedHILOC(prob, model, tau0=1.0, settings=HILOCSettings())
+        HILOC(prob, model, settings=HILOCSettings(tau0=1.0))
 
 
 def test_bench_point_reports_the_trials_of_both_starts():
