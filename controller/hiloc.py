@@ -280,31 +280,38 @@ class OnlineStep:
         self.ah = np.ascontiguousarray(alpha * sweep.h)
         self.lb = np.ascontiguousarray(problem.lo - U)
         self.ub = np.ascontiguousarray(problem.hi - U)
-        self.dU = np.zeros_like(self.uref)   # the updates applied, for the next sweep and the log
-        self.updates = self.dU
         self.qp = BoxQP(U.shape[1])
         # the unconstrained step -H^-1 f is the QP's minimiser whenever it is inside the box
         # (H is positive definite): one product instead of a QP solve on most steps
         self.Hinv = np.ascontiguousarray(np.linalg.inv(self.H))
-        self._box = [list(zip(lo, hi)) for lo, hi in zip(self.lb.tolist(), self.ub.tolist())]
         self.rule = stop
         self.stop = False          # the runner may end the trial after this step
         self.stopped_at: int | None = None
         n, m = self.xref.shape[1], self.uref.shape[1]
-        if n * m <= SCALAR_MAX:
-            # the arm's step in Python floats, as one affine map of the measured state:
-            # u = U_j + du, du = -Hinv_j (aK_j (x - xref_j) + ah_j) = G_j x + c_j while inside
-            # the box; eight small numpy calls cost more (measured alone 7.9 -> see `hil
-            # bench session`), and in a session numpy's code is cold after the wire's Python
+        self.scalar = n * m <= SCALAR_MAX
+        if self.scalar:
+            # small n m (the arm's 6 x 3): the step in Python floats, one affine map of the
+            # measured state while inside the box, u = U_j - Hinv_j (aK_j (x - xref_j) + ah_j)
+            # = G_j x + e_j; eight small numpy calls cost 3x more alone, and more still in a
+            # session, where numpy's code is cold after the wire's Python
             G = -np.einsum("kab,kbc->kac", self.Hinv, self.aK)
             e = self.uref + np.einsum("kab,kb->ka", -self.Hinv, self.ah) - np.einsum("kab,kb->ka", G, self.xref)
             self._affine = _affine(n, m)
             self._steps = list(zip(G.reshape(self.N, -1).tolist(), e.tolist()))
             self._u_box = list(zip(np.asarray(problem.lo, float).tolist(), np.asarray(problem.hi, float).tolist()))
             self._rows = self.uref.tolist()     # u per step (U where no step ran)
-            self.__class__ = _ScalarOnlineStep
+        else:
+            self.dU = np.zeros_like(self.uref)
+            self._box = [list(zip(lo, hi)) for lo, hi in zip(self.lb.tolist(), self.ub.tolist())]
+
+    @property
+    def updates(self) -> np.ndarray:
+        """du per step as applied (N, m; 0 where no step ran): for the next sweep and the log."""
+        return np.array(self._rows, float) - self.uref if self.scalar else self.dU
 
     def __call__(self, j: int, x: np.ndarray) -> np.ndarray:
+        if self.scalar:
+            return self._scalar_step(j, x)
         if not 0 <= j < self.N:
             raise ValueError(f"time step: expected 0 <= j < {self.N}, got {j}")
         try:
@@ -323,6 +330,31 @@ class OnlineStep:
                 break
         self.dU[j] = du
         u = self.uref[j] + du
+        if self.rule is not None and not self.stop and self.rule.record(j, x, u):
+            self.stop, self.stopped_at = True, j
+        return u
+
+    def _scalar_step(self, j: int, x) -> np.ndarray:
+        """__call__ in Python floats: the same step, rounded differently (1e-17)."""
+        if not 0 <= j < self.N:
+            raise ValueError(f"time step: expected 0 <= j < {self.N}, got {j}")
+        G, e = self._steps[j]
+        try:
+            u = self._affine(x.tolist() if type(x) is np.ndarray else x, G, e)
+        except ValueError:
+            raise ValueError(f"measured state at step {j}: expected {self.xref.shape[1]} values, got {x}") from None
+        if not math.isfinite(sum(u)):
+            raise ValueError(f"measured state at step {j}: expected finite values, got {x}")
+        for v, (lo, hi) in zip(u, self._u_box):
+            if not lo <= v <= hi:      # a bound is active: the QP decides
+                dx = np.asarray(x, float) - self.xref[j]
+                du = self.qp.solve(self.H[j], self.aK[j] @ dx + self.ah[j], self.lb[j], self.ub[j])
+                u = self.uref[j] + du
+                self._rows[j] = u.tolist()
+                break
+        else:
+            self._rows[j] = u
+            u = np.array(u)
         if self.rule is not None and not self.stop and self.rule.record(j, x, u):
             self.stop, self.stopped_at = True, j
         return u
@@ -346,42 +378,6 @@ def _affine(n: int, m: int):
 
 
 _AFFINE: dict = {}
-
-
-class _ScalarOnlineStep(OnlineStep):
-    """OnlineStep.__call__ in Python floats for small n m (see OnlineStep.__init__): the
-    same step, rounded differently (1e-17); the controls kept as rows, the updates handed
-    out as an array (u - U)."""
-
-    @property
-    def updates(self) -> np.ndarray:
-        return np.array(self._rows, float) - self.uref
-
-    dU = updates
-
-    def __call__(self, j: int, x) -> np.ndarray:
-        if not 0 <= j < self.N:
-            raise ValueError(f"time step: expected 0 <= j < {self.N}, got {j}")
-        G, e = self._steps[j]
-        try:
-            u = self._affine(x.tolist() if type(x) is np.ndarray else x, G, e)
-        except ValueError:
-            raise ValueError(f"measured state at step {j}: expected {self.xref.shape[1]} values, got {x}") from None
-        if not math.isfinite(sum(u)):
-            raise ValueError(f"measured state at step {j}: expected finite values, got {x}")
-        for v, (lo, hi) in zip(u, self._u_box):
-            if not lo <= v <= hi:      # a bound is active: the QP decides
-                dx = np.asarray(x, float) - self.xref[j]
-                du = self.qp.solve(self.H[j], self.aK[j] @ dx + self.ah[j], self.lb[j], self.ub[j])
-                u = self.uref[j] + du
-                self._rows[j] = u.tolist()
-                break
-        else:
-            self._rows[j] = u
-            u = np.array(u)
-        if self.rule is not None and not self.stop and self.rule.record(j, x, u):
-            self.stop, self.stopped_at = True, j
-        return u
 
 
 class OpenLoop:

@@ -328,7 +328,7 @@ def test_the_online_step_is_the_exact_qp_solution_active_bounds_or_not(scale, sc
     X = rng.standard_normal((N + 1, n))
     U = 0.5 * rng.uniform(prob.lo, prob.hi, size=(N, m))
     step = OnlineStep(prob, sweep, X, U, 0.7)
-    assert (type(step).__name__ == "_ScalarOnlineStep") == scalar
+    assert step.scalar == scalar
     active = 0
     applied = np.zeros((N, m))
     for j in range(N):
@@ -348,7 +348,7 @@ def test_the_online_step_is_the_exact_qp_solution_active_bounds_or_not(scale, sc
 
 
 def test_a_session_with_the_python_float_step_sends_the_same_frames_as_with_numpy(tmp_path, monkeypatch):
-    """The arm's online step in Python floats (controller.hiloc._ScalarOnlineStep) rounds
+    """The arm's online step in Python floats (OnlineStep.scalar) rounds
     differently from the numpy one (1e-17): the torques on the wire are per-mille counts, so
     a session sends the same setpoint frames, measures the same states and costs."""
     import controller.hiloc as hiloc
