@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 from scipy.linalg import logm
 
+from controller import lowpass
 from controller.problem import ArmDiscreteModel, LinearModel
 from plants.arm import BASE_NAMES, ArmModel
 from plants.lti import LTISystem
@@ -69,10 +70,7 @@ def low_pass(a: np.ndarray, dt: float, fc: float | None) -> np.ndarray:
     """Zero-phase 4th-order Butterworth low-pass at fc Hz along axis 0 (None: unfiltered)."""
     if fc is None:
         return a
-    from scipy.signal import butter, sosfiltfilt   # lazy: scipy.signal costs ~0.5 s at start-up
-
-    sos = butter(4, fc, fs=1.0 / dt, output="sos")
-    return sosfiltfilt(sos, a, axis=0, padtype="odd", padlen=min(len(a) - 1, int(3 / (fc * dt))))
+    return lowpass.filtfilt(lowpass.butter_sos(4, fc, 1.0 / dt), a, min(len(a) - 1, int(3 / (fc * dt))))
 
 
 def derivatives(q: np.ndarray, dt: float, fc: float | None):
