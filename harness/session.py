@@ -40,7 +40,7 @@ from harness.homing import prepare_start, start_check
 from harness.log.analyze import open_log
 from harness.log.channels import TOPICS, message_trial
 from harness.log.viewer import PROTO as VIEWER_PROTO, geometry as viewer_geometry
-from harness.log.writer import LogExists, McapLog, exists_message, stamp
+from harness.log.writer import LogExists, McapLog, discard_writer, exists_message, spawn_writer, stamp
 from harness.methods import build_method, needs_alg1
 from harness.trial import FrameBuffer, run_trial
 from plants.errors import UserError
@@ -164,18 +164,23 @@ class Session:
         cache = Path(cfg.output.dir) / ".cache"
         if needs_alg1(cfg):
             self.out(f"{cfg.method.name.upper()}: Algorithm 1 on the model (cached in {cache}) ...")
-        if sweep_kernel.needs_compile():      # once per install: numba compiles the sweep
-            self.out("compiling HIL-OC's sweep kernel with numba (once, about 20 s) ...")
-        sweep_kernel.warm()
-        t = time.perf_counter()
-        method = build_method(cfg, problem, model, cache)
-        offline_s = time.perf_counter() - t
-        for tr in self.replay:   # resume: the same decisions from the same measurements
-            method.finish_trial(tr["X"], tr["U"])
-        fmu_path = Path(cfg.plant.fmu) if cfg.plant.fmu else ensure_fmu()
-        import zipfile
-        with zipfile.ZipFile(fmu_path) as z:
-            md = z.read("modelDescription.xml")
+        writer = spawn_writer()   # imports on the other core while this one sets up
+        try:
+            if sweep_kernel.needs_compile():      # once per install: numba compiles the sweep
+                self.out("compiling HIL-OC's sweep kernel with numba (once, about 20 s) ...")
+            sweep_kernel.warm()
+            t = time.perf_counter()
+            method = build_method(cfg, problem, model, cache)
+            offline_s = time.perf_counter() - t
+            for tr in self.replay:   # resume: the same decisions from the same measurements
+                method.finish_trial(tr["X"], tr["U"])
+            fmu_path = Path(cfg.plant.fmu) if cfg.plant.fmu else ensure_fmu()
+            import zipfile
+            with zipfile.ZipFile(fmu_path) as z:
+                md = z.read("modelDescription.xml")
+        except BaseException:
+            discard_writer(writer)
+            raise
         interrupted = False
         stop_signal = 0
         old_term = signal.getsignal(signal.SIGTERM)
@@ -206,7 +211,8 @@ class Session:
             while True:
                 try:
                     log = McapLog(path, cfg.to_toml(), meta, md, replace=self.overwrite,
-                                  viewer=_viewer_geometry(cfg, problem), live=self.live)
+                                  viewer=_viewer_geometry(cfg, problem), live=self.live,
+                                  proc=writer)
                     break
                 except LogExists:
                     if self.path or cfg.output.name:
@@ -262,6 +268,8 @@ class Session:
             discard = not self._started   # failed before its first trial: no log to keep
             raise
         finally:
+            if log is None:
+                discard_writer(writer)    # never started: no file
             try:
                 if rig is not None:
                     rig.close()

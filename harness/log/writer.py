@@ -225,7 +225,8 @@ class McapLog:
 
     def __init__(self, path: str | Path, config_toml: str = "", session: dict | None = None,
                  model_description: bytes | None = None, replace: bool = False,
-                 viewer: dict | None = None, live: int | None = None):
+                 viewer: dict | None = None, live: int | None = None,
+                 proc: subprocess.Popen | None = None):
         self.path = Path(path)
         self.error: BaseException | None = None
         self.encode_s: list[float] = []   # per trial: encoding and writing its messages [s]
@@ -237,20 +238,18 @@ class McapLog:
             raise UserError("harness needs mcap >= 1.6 (Writer.flush); "
                             ".venv/bin/pip install 'mcap>=1.6,<2'")
         self._claim = _claim(self.path, replace)   # held until close: one session per file
-        # a child process by subprocess (not multiprocessing: a Dask worker is a daemonic
-        # process, which multiprocessing forbids children), in its own session so the
-        # terminal's Ctrl-C reaches only the session, which then closes the log
         try:
-            self._proc = subprocess.Popen(
-                [sys.executable, "-c", _BOOT], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                start_new_session=True)
+            self._proc = proc if proc is not None else spawn_writer()
             self._out, self._in = self._proc.stdin, self._proc.stdout
-            self._send(("start", list(sys.path), str(self.path), config_toml, session or {},
+            self._send(("start", str(self.path), config_toml, session or {},
                         model_description, viewer, live))
             self._answer()            # the metadata and attachments are on disk (or the error)
             self._raise()
             self.live_port = self._live_port
         except BaseException:
+            child = getattr(self, "_proc", None)
+            if child is not None:
+                discard_writer(child)
             self._release(unlink=self._empty())   # a writer that never wrote leaves no file
             raise
 
@@ -374,10 +373,36 @@ class McapLog:
             raise self.error
 
 
-# the writer process: its first item names the import path, so it imports this module
-# as its parent does (an editable install, a test's sys.path)
-_BOOT = ("import pickle, sys; item = pickle.load(sys.stdin.buffer); sys.path[:0] = item[1]; "
-         "from harness.log.writer import writer_main; writer_main(item)")
+# the writer process: its argument is the import path, so it imports this module as its
+# parent does (an editable install, a test's sys.path), before its first item arrives
+_BOOT = ("import json, sys; sys.path[:0] = json.loads(sys.argv[1]); "
+         "from harness.log.writer import writer_boot; writer_boot()")
+
+
+def spawn_writer() -> subprocess.Popen:
+    """A writer process for the next McapLog (its `proc`): it imports while its parent
+    goes on (0.3 s of a session's start, on the other core), and creates no file until
+    the log starts; one that is never used ends at the end of its stdin (or a kill)."""
+    # subprocess (not multiprocessing: a Dask worker is a daemonic process, which
+    # multiprocessing forbids children), in its own session so the terminal's Ctrl-C
+    # reaches only the session, which then closes the log
+    return subprocess.Popen([sys.executable, "-c", _BOOT, json.dumps(sys.path)],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True)
+
+
+def discard_writer(proc: subprocess.Popen) -> None:
+    """A writer process that is not (or no longer) wanted: gone, and reaped."""
+    if proc.poll() is None:
+        proc.kill()
+    proc.wait()
+
+
+def writer_boot() -> None:
+    try:
+        start = pickle.load(sys.stdin.buffer)
+    except (EOFError, OSError, pickle.UnpicklingError):
+        return          # never used: no file
+    writer_main(start)
 
 
 def writer_main(start: tuple) -> None:
@@ -397,7 +422,7 @@ def writer_main(start: tuple) -> None:
         except OSError:
             pass      # the session is gone; the file is still finished
 
-    _, _, path, config_toml, session, model_description, viewer, live = start
+    _, path, config_toml, session, model_description, viewer, live = start
     w = _Writer(Path(path))
     answer(w.start(config_toml, session, model_description, viewer, live))
     while True:

@@ -322,6 +322,39 @@ def test_a10_a_failure_before_the_first_trial_removes_the_log(tmp_path, virtual_
     assert not (tmp_path / "x.mcap").exists()
 
 
+def _writer_children() -> list[int]:
+    """This process's log writer children (harness.log.writer.spawn_writer), still running."""
+    kids = []
+    for task in Path(f"/proc/{os.getpid()}/task").iterdir():
+        kids += [int(p) for p in (task / "children").read_text().split()]
+    out = []
+    for pid in kids:
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
+        except OSError:
+            continue
+        if b"writer_boot" in cmd:
+            out.append(pid)
+    return out
+
+
+@pytest.mark.parametrize("where", ["rig", "setup"])
+def test_a10_the_writer_started_early_leaves_no_file_and_no_process(tmp_path, virtual_bus, monkeypatch, where):
+    """The session starts its log writer before its set-up (the imports overlap it); a
+    session refused before the log starts leaves neither a file nor that process."""
+    import harness.session as session
+
+    def refuse(*a, **k):
+        raise UserError(f"refused in the {where}")
+    monkeypatch.setattr(session, "open_rig" if where == "rig" else "build_method", refuse)
+    before = _writer_children()
+    cfg = short_config(tmp_path, virtual_bus, output={"name": "x"})
+    with pytest.raises(UserError, match=f"refused in the {where}"):
+        Session(cfg, out=quiet).run()
+    assert not (tmp_path / "x.mcap").exists()
+    assert _writer_children() == before
+
+
 # ---- A11 + A12: through a wrapper that holds the process open or breaks the plant -------------------
 
 # The wrappers wait for a file, not for stdin: reading stdin flushes stdout in CPython.
