@@ -2,6 +2,9 @@
 
     hil plant --bus socketcan:vcan0 [--fmu PATH] [--param NAME=VALUE ...]
         the stand-in hardware until Ctrl-C / SIGTERM
+    hil plant --device fmu [--bus-fmu PATH]   the same devices as the LS-BUS network FMU
+    hil bus-fmu build [--force]               build fmus/arm_bus.fmu (FMI-LS-BUS network FMU)
+    hil bus-fmu bench [--syncs N]             us per SYNC: PlantNode against FmuNode
 
 Also runnable as `python -m can_bridge.cli plant ...`: how `can_bridge.rig` starts the plant
 as a child process (with the whole specification as one `--spec-json` blob), so it does not
@@ -18,7 +21,7 @@ from typing import Optional
 from can_bridge import host
 from can_bridge.host import set_scheduling
 from can_bridge.rig import PlantProcess
-from can_bridge.wire.settings import AnswerOrder, PlantSettings, Scheduling, SetpointTiming
+from can_bridge.wire.settings import AnswerOrder, PlantDevice, PlantSettings, Scheduling, SetpointTiming
 from plants.errors import UserError, run_command
 from plants.fields import choices
 from plants.params import parse_overrides
@@ -40,6 +43,11 @@ def floats(text: Optional[str], n: int, what: str) -> Optional[list[float]]:
 def add_plant_options(p: argparse.ArgumentParser) -> None:
     """The stand-in's options shared by `hil plant` and `hil loop`."""
     p.add_argument("--fmu", metavar="PATH", help="arm FMU (default: the project's, built on demand)")
+    p.add_argument("--device", choices=choices(PlantDevice), default=PlantDevice.PYTHON.value,
+                   help="python: the drives and encoders in Python around the arm FMU (default); "
+                        "fmu: all of it as the FMI-LS-BUS network FMU")
+    p.add_argument("--bus-fmu", metavar="PATH", help="with --device fmu: the network FMU "
+                   "(default: the project's arm_bus.fmu, built on demand)")
     p.add_argument("--param", action="append", metavar="NAME=VALUE",
                    help="override an FMU parameter (plants.params); repeatable")
     p.add_argument("--setpoint-timing", choices=choices(SetpointTiming), default=SetpointTiming.IDEAL.value,
@@ -65,7 +73,8 @@ def add_plant_options(p: argparse.ArgumentParser) -> None:
 
 
 def plant_settings(args) -> PlantSettings:
-    return PlantSettings(fmu=args.fmu or "", params=parse_overrides(args.param),
+    return PlantSettings(fmu=args.fmu or "", device=args.device, bus_fmu=args.bus_fmu or "",
+                         params=parse_overrides(args.param),
                          encoder_noise=args.encoder_noise, seed=args.seed,
                          start_error=args.start_error, start_velocity=args.start_velocity,
                          reset=not args.no_reset, answer_order=args.answer_order,
@@ -94,6 +103,18 @@ def register(subparsers) -> None:
     p.add_argument("--spec-json", help=argparse.SUPPRESS)   # a whole PlantProcess (can_bridge.rig)
     p.set_defaults(func=cmd_plant)
 
+    b = subparsers.add_parser("bus-fmu", help="build or benchmark the arm as an FMI-LS-BUS network FMU",
+                              description="fmus/arm_bus.fmu: the drives, encoders and physics behind "
+                              "an FMI-LS-BUS 1.0 CAN network terminal (docs/ls-bus.md).")
+    sub = b.add_subparsers(dest="bus_fmu_command", metavar="ACTION")
+    b.set_defaults(func=lambda args: (b.print_help(), 2)[1])
+    build = sub.add_parser("build", help="build it if its sources changed (or always, with --force)")
+    build.add_argument("--force", action="store_true", help="rebuild even if up to date")
+    build.set_defaults(func=cmd_bus_build)
+    bench = sub.add_parser("bench", help="us per SYNC in lockstep: PlantNode against FmuNode")
+    bench.add_argument("--syncs", type=int, default=5000, help="SYNCs per round (default 5000)")
+    bench.set_defaults(func=cmd_bus_bench)
+
 
 def _spec(args):
 
@@ -108,6 +129,20 @@ def _spec(args):
                         sync_timeout=args.sync_timeout, sync_loss_cycles=args.sync_loss_cycles,
                         rpdo_timeout=args.rpdo_timeout,
                         null_plant=args.null_plant, sched=Scheduling(args.sched))   # = plant.sched
+
+
+def cmd_bus_build(args) -> int:
+    from can_bridge.device.bus_fmu import build_bus_fmu_report
+
+    path, seconds = build_bus_fmu_report(force=args.force)
+    print(f"{path} (up to date)" if seconds is None else f"{path} (built in {seconds:.2f} s)")
+    return 0
+
+
+def cmd_bus_bench(args) -> int:
+    from can_bridge.device.bench_bus import main
+
+    return main(args.syncs)
 
 
 def cmd_plant(args) -> int:
@@ -137,7 +172,7 @@ def cmd_plant(args) -> int:
         stats = node.snapshot_stats()
         node.close()
     print(f"hil plant: stopped after {stats['sync']} SYNCs, {stats['rpdo']} setpoints, "
-          f"{stats['faults']} faults", flush=True)
+          f"{stats.get('faults', '?')} faults", flush=True)
     return 0
 
 

@@ -31,7 +31,7 @@ from can_bridge.device.truth import TruthRecorder, TruthTap
 from can_bridge.faults import FaultLayer, RigFaults, rig_faults
 from can_bridge.master.controller_node import ControllerNode
 from can_bridge.wire.bus import FrameHook, parse_spec
-from can_bridge.wire.settings import PlantSettings, Scheduling, SetpointTiming, WireSettings
+from can_bridge.wire.settings import PlantDevice, PlantSettings, Scheduling, SetpointTiming, WireSettings
 from plants.errors import UserError
 from plants.params import X0
 
@@ -97,6 +97,8 @@ class PlantProcess:
         """The PlantNode of this specification (not started)."""
 
         p = self.plant
+        if p.device == PlantDevice.FMU:
+            return self._fmu_node(on_step, on_frame)
         node = PlantNode(self.bus, NullPlant(self.period) if self.null_plant else None,
                          fmu=p.fmu or None, params=p.params, x0=self.x0, period=self.period,
                          setpoint_timing=self.setpoint_timing, sync_timeout=self.sync_timeout,
@@ -116,6 +118,29 @@ class PlantProcess:
             node.encoders.hook = invalid
         if self.faults:
             FaultLayer.from_process(self).install(node)
+        return node
+
+    def _fmu_node(self, on_step=None, on_frame: Optional[FrameHook] = None):
+        """The network FMU's node; what it cannot honour is refused, naming the setting."""
+        from can_bridge.device.fmu_node import FmuNode, refuse
+
+        if self.null_plant:
+            refuse("null_plant", True, "the FMU always has its physics")
+        if self.encoder_fault_at is not None:
+            refuse("encoder_fault_at", self.encoder_fault_at, "no Python encoder hook in the FMU")
+        p = self.plant
+        node = FmuNode(self.bus, fmu=p.bus_fmu or None, params=p.params, x0=self.x0, period=self.period,
+                       setpoint_timing=self.setpoint_timing, sync_timeout=self.sync_timeout,
+                       sync_loss_cycles=self.sync_loss_cycles, rpdo_timeout=self.rpdo_timeout,
+                       truth_stream=self.truth_stream, encoder_noise=p.encoder_noise, seed=p.seed,
+                       reset=p.reset, start_error=p.start_error, start_velocity=p.start_velocity,
+                       answer_order=p.answer_order, on_step=on_step, on_frame=on_frame)
+        if self.faults:
+            try:
+                node.install_faults(FaultLayer.from_process(self))
+            except BaseException:
+                node.close()
+                raise
         return node
 
 
@@ -189,7 +214,7 @@ class RigSpec:
 class Rig:
     spec: RigSpec
     ctl: Optional[ControllerNode]
-    plant: Optional[PlantNode] = None           # the stand-in, in this process
+    plant: Optional[PlantNode] = None           # the stand-in, in this process (or an FmuNode)
     proc: Optional[subprocess.Popen] = None     # the stand-in, in a child process
     truth: Optional[TruthRecorder | TruthTap] = None   # None: no ground truth
     faults: Optional[RigFaults] = None          # injection records, host faults; None: no faults

@@ -29,8 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
+from can_bridge.device.bus_fmu import ensure_bus_fmu
 from can_bridge.host import freeze_heap
 from can_bridge.rig import open_rig
+from can_bridge.wire.settings import PlantDevice
 from controller import sweep_kernel
 from controller.homing import HomingError
 from controller.method import LearningMethod, Method, TimedPolicy
@@ -172,7 +174,10 @@ class Session:
         offline_s = time.perf_counter() - t
         for tr in self.replay:   # resume: the same decisions from the same measurements
             method.finish_trial(tr["X"], tr["U"])
-        fmu_path = Path(cfg.plant.fmu) if cfg.plant.fmu else ensure_fmu()
+        if cfg.plant.device == PlantDevice.FMU:   # the log attaches the FMU that ran
+            fmu_path = Path(cfg.plant.bus_fmu) if cfg.plant.bus_fmu else ensure_bus_fmu()
+        else:
+            fmu_path = Path(cfg.plant.fmu) if cfg.plant.fmu else ensure_fmu()
         import zipfile
         with zipfile.ZipFile(fmu_path) as z:
             md = z.read("modelDescription.xml")

@@ -68,6 +68,13 @@ class AnswerOrder(StrEnum):
     INTERLEAVED = "interleaved"
 
 
+class PlantDevice(StrEnum):
+    """What stands in for the arm's devices: PlantNode in Python around the physics FMU, or
+    the network FMU (FMI-LS-BUS; drives, encoders and physics in C, can_bridge.device.fmu)."""
+    PYTHON = "python"
+    FMU = "fmu"
+
+
 class RxPath(StrEnum):
     """The controller's hot receive: in the loop's thread (a receiver thread of its own was
     measured slower in the UML guest, and the kernel's SYNC now reads one wire-ordered
@@ -141,7 +148,9 @@ class WireSettings(Settings):
 class PlantSettings(Settings):
     """The stand-in hardware (the [plant] section): FMU, parameter overrides, encoder noise."""
 
+    device: PlantDevice = choice(PlantDevice.PYTHON)   # python: PlantNode; fmu: the LS-BUS network FMU
     fmu: str = text("")                              # the plant FMU's path ("": the bundled one, built on first use)
+    bus_fmu: str = text("")                          # device = fmu: the network FMU's path ("": the bundled arm_bus.fmu, built on first use)
     params: dict = table(check_arm_overrides)        # the true arm's parameter overrides of TRUE, NAME = value (SI)
     encoder_noise: float = number(0.0, nonneg=True)   # rad, std of white angle noise on each encoder reading (before the 12-bit rounding)
     seed: int = number(0, nonneg=True, integer=True)  # of the encoder noise and the start error
@@ -155,8 +164,12 @@ class PlantSettings(Settings):
                                                   # where permitted, as a device answers at once
 
     def check(self) -> None:
-        if self.fmu and not Path(self.fmu).is_file():
-            raise SettingError("fmu", f"expected the path of an .fmu file, {self.fmu!r} does not exist")
+        for name in ("fmu", "bus_fmu"):
+            path = getattr(self, name)
+            if path and not Path(path).is_file():
+                raise SettingError(name, f"expected the path of an .fmu file, {path!r} does not exist")
+        if self.device == PlantDevice.FMU and self.fmu:
+            raise SettingError("fmu", "device = fmu runs the network FMU (bus_fmu), not the physics FMU")
         # the ranges of ArmParams, checked here rather than when the plant starts
         try:
             TRUE.with_values(**self.params)
