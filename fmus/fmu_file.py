@@ -45,14 +45,15 @@ def expected_layout() -> list[tuple[str, int, str, str]]:
     return out
 
 
-def _layout_mismatch(md) -> str | None:
-    """The first way `md`'s variables differ from expected_layout(), as 'variable q1: ...'; or None."""
+def _layout_mismatch(md, layout=None) -> str | None:
+    """The first way `md`'s variables differ from `layout` (default expected_layout()), as
+    'variable q1: ...'; or None."""
     by_name: dict[str, list] = {}
     by_vr: dict[int, list] = {}
     for v in md.modelVariables:
         by_name.setdefault(v.name, []).append(v)
         by_vr.setdefault(v.valueReference, []).append(v)
-    for name, vr, causality, typ in expected_layout():
+    for name, vr, causality, typ in (layout if layout is not None else expected_layout()):
         found = by_name.get(name, [])
         if not found:
             return f"variable {name}: missing"
@@ -75,26 +76,26 @@ def _nbytes(n: int) -> str:
     return "1 byte" if n == 1 else f"{n} bytes"
 
 
-def _check_zip(path: Path, data: bytes) -> None:
+def _check_zip(path: Path, data: bytes, expected: str = _EXPECTED) -> None:
     """Refuse anything that is not a complete zip archive, saying what it looks like instead."""
     if not data:
-        raise UserError(f"not an FMU: {path} is empty (0 bytes); expected {_EXPECTED}")
+        raise UserError(f"not an FMU: {path} is empty (0 bytes); expected {expected}")
     if not zipfile.is_zipfile(io.BytesIO(data)):
         head = data[:4]
         if head == b"PK\x03\x04"[:len(head)]:  # begins like a zip archive, has no end
             raise UserError(f"not an FMU: {path} is a truncated or corrupt zip archive ({_nbytes(len(data))}, "
-                            f"no end-of-archive record); expected {_EXPECTED} (copy or rebuild it)")
+                            f"no end-of-archive record); expected {expected} (copy or rebuild it)")
         raise UserError(f"not an FMU: {path} is not a zip archive ({_nbytes(len(data))} starting with "
-                        f"{head.hex()}); expected {_EXPECTED}")
+                        f"{head.hex()}); expected {expected}")
 
 
-def _check_fmi_version(path: Path, xml: bytes) -> None:
+def _check_fmi_version(path: Path, xml: bytes, expected: str = _EXPECTED) -> None:
     """Read fmiVersion ourselves: FMPy's FMI 3 reader fails on other versions with nonsense."""
     try:
         root = ET.fromstring(xml)
     except ET.ParseError as exc:
         raise UserError(f"modelDescription.xml in {path} is not well-formed XML ({_one_line(exc)}); "
-                        f"expected {_EXPECTED}") from None
+                        f"expected {expected}") from None
     if root.tag != "fmiModelDescription":
         raise UserError(f"modelDescription.xml in {path} has root element <{root.tag}>, expected "
                         "<fmiModelDescription>")
@@ -213,9 +214,13 @@ def _verify_library(key: tuple, library: Path) -> str | None:
 # ---- the model description -----------------------------------------------------------------
 
 class _FMUFile:
-    """An FMU file read once and checked: its bytes, model description and binary member."""
+    """An FMU file read once and checked: its bytes, model description and binary member.
+    `layout` (name, valueReference, causality, type) is what its reader needs (default the
+    arm FMU's, expected_layout()), `kind` and `source` name it in errors; `internal_step`:
+    it must declare fixedInternalStepSize (the arm FMU's runtime steps by it)."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, layout=None, kind: str = "a three-link-arm FMU of this project",
+                 source: str = "fmus/build.py", internal_step: bool = True):
         import fmpy
         from fmpy import read_model_description
         if not path.exists():
@@ -227,7 +232,8 @@ class _FMUFile:
             data = path.read_bytes()  # one snapshot: every check and the extraction see the same bytes
         except OSError as exc:
             raise UserError(f"cannot read FMU {path}: {_one_line(exc)}") from None
-        _check_zip(path, data)
+        expected = f"an FMI 3.0 Co-Simulation FMU (a zip archive) built by {source}"
+        _check_zip(path, data, expected)
         try:
             with zipfile.ZipFile(io.BytesIO(data)) as zf:
                 infos = {i.filename: i for i in zf.infolist()}
@@ -238,9 +244,9 @@ class _FMUFile:
                     near = [n for n in infos if n.lower().rsplit("/", 1)[-1] == "modeldescription.xml"]
                     hint = (f" (found {near[0]}: zip the FMU's contents, not its folder)"
                             if near and "/" in near[0] else f" (found {near[0]})" if near else "")
-                    raise UserError(f"{path} has no modelDescription.xml at its root{hint}; expected {_EXPECTED}")
-                xml = zf.read("modelDescription.xml")
-                _check_fmi_version(path, xml)
+                    raise UserError(f"{path} has no modelDescription.xml at its root{hint}; expected {expected}")
+                xml = self.xml = zf.read("modelDescription.xml")
+                _check_fmi_version(path, xml, expected)
                 md = read_model_description(io.BytesIO(data), validate=False)
                 if md.coSimulation is None:
                     raise UserError(f"{path} is an FMI {md.fmiVersion} FMU without Co-Simulation; "
@@ -252,14 +258,15 @@ class _FMUFile:
             raise
         except Exception as exc:  # zipfile, lxml and FMPy raise many kinds
             raise UserError(f"cannot read FMU {path}: {_one_line(exc)}") from None
+        layout = list(layout() if callable(layout) else layout) if layout is not None else expected_layout()
         have = {v.name for v in md.modelVariables}
-        missing = [n for n, *_ in expected_layout() if n not in have]
+        missing = [n for n, *_ in layout if n not in have]
         if missing:
-            raise UserError(f"{path} is not a three-link-arm FMU of this project: missing variables "
+            raise UserError(f"{path} is not {kind}: missing variables "
                             + ", ".join(missing[:8]) + (" ..." if len(missing) > 8 else ""))
-        mismatch = _layout_mismatch(md)
+        mismatch = _layout_mismatch(md, layout)
         if mismatch:
-            raise UserError(f"{path} does not have the variable layout of fmus/build.py: {mismatch}")
+            raise UserError(f"{path} does not have the variable layout of {source}: {mismatch}")
         if lib is None:
             raise UserError(f"{path} has no binary for this platform ({binary})")
         if ext == ".so":
@@ -270,10 +277,24 @@ class _FMUFile:
             if problem:
                 raise UserError(f"{path}: {binary} is {problem}; expected a complete shared library "
                                 "(rebuild the FMU)")
-        if not md.coSimulation.fixedInternalStepSize:
+        if internal_step and not md.coSimulation.fixedInternalStepSize:
             raise UserError(f"{path} declares no fixedInternalStepSize")
         self.path, self.data, self.md, self.binary = path, data, md, binary
         self.key = (str(path.resolve()), st.st_mtime_ns, st.st_size, infos[binary].CRC)
+
+
+def checked_fmu(path: Path, layout=None, kind: str = "a three-link-arm FMU of this project",
+                source: str = "fmus/build.py", internal_step: bool = True) -> _FMUFile:
+    """The FMU file at `path` checked as `_FMUFile` does (`.data`: its bytes, `.md`, `.xml`:
+    its modelDescription.xml, `.binary`, `.key`); `library_problem(fmu, extracted)` then
+    loads its library in a child process first."""
+    return _FMUFile(Path(path), layout, kind, source, internal_step)
+
+
+def library_problem(fmu: _FMUFile, library: Path) -> str | None:
+    """Why the extracted shared library of a checked FMU would not load (a child process
+    tries first, once per file version), or None."""
+    return _verify_library(fmu.key, library)
 
 
 def read_arm_model_description(path: Path):

@@ -29,12 +29,15 @@ from pathlib import Path
 
 import numpy as np
 
+from can_bridge.device.bus_fmu import checked as checked_bus_fmu, ensure_bus_fmu
 from can_bridge.host import freeze_heap
 from can_bridge.rig import open_rig
+from can_bridge.wire.settings import PlantDevice
 from controller import sweep_kernel
 from controller.homing import HomingError
 from controller.method import LearningMethod, Method, TimedPolicy
 from fmus.build import ensure_fmu
+from fmus.fmu_file import checked_fmu
 from harness.config import Config, from_dict
 from harness.homing import prepare_start, start_check
 from harness.log.analyze import open_log
@@ -174,10 +177,7 @@ class Session:
             offline_s = time.perf_counter() - t
             for tr in self.replay:   # resume: the same decisions from the same measurements
                 method.finish_trial(tr["X"], tr["U"])
-            fmu_path = Path(cfg.plant.fmu) if cfg.plant.fmu else ensure_fmu()
-            import zipfile
-            with zipfile.ZipFile(fmu_path) as z:
-                md = z.read("modelDescription.xml")
+            md = _model_description(cfg)
         except BaseException:
             discard_writer(writer)
             raise
@@ -414,6 +414,14 @@ class Session:
         if self._report:
             self.out(self._report)
             self._report = None
+
+
+def _model_description(cfg) -> bytes:
+    """The modelDescription.xml of the FMU the session will run, for the log; the file
+    checked first (fmus.fmu_file), so that a broken one is a one-line error before the rig."""
+    if cfg.plant.device == PlantDevice.FMU:
+        return checked_bus_fmu(Path(cfg.plant.bus_fmu) if cfg.plant.bus_fmu else ensure_bus_fmu()).xml
+    return checked_fmu(Path(cfg.plant.fmu) if cfg.plant.fmu else ensure_fmu()).xml
 
 
 def _viewer_geometry(cfg, problem) -> dict:

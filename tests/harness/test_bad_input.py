@@ -727,3 +727,35 @@ def test_a_model_the_learner_did_not_identify_is_loaded_with_a_warning(tmp_path)
     assert len(warn) == 1 and "did not identify this model (D11 known to +-16% only)" in warn[0], r.stderr
     events = [m for _, m in open_log(tmp_path / "s.mcap").topic("/session/event") if m["kind"] == "warning"]
     assert [m["text"] for m in events] == [warn[0].removeprefix("hil: warning: ")]
+
+
+# ---- a broken FMU of either kind, given by config ------------------------------------------------
+
+def _cut_binary(src: Path, dst: Path) -> Path:
+    """`src` with its shared library cut to a third (dlopen of it would be a SIGBUS)."""
+    import zipfile
+    with zipfile.ZipFile(src) as z, zipfile.ZipFile(dst, "w") as out:
+        for info in z.infolist():
+            data = z.read(info)
+            out.writestr(info, data[:len(data) // 3] if info.filename.endswith(".so") else data)
+    return dst
+
+
+@pytest.mark.parametrize("device", ["python", "fmu"])
+@pytest.mark.parametrize("broken", ["garbage", "cut binary"])
+def test_a_broken_fmu_in_the_config_is_one_line_before_any_rig(tmp_path, device, broken):
+    from can_bridge.device.bus_fmu import ensure_bus_fmu
+    from fmus.build import ensure_fmu
+
+    key = "plant.bus_fmu" if device == "fmu" else "plant.fmu"
+    if broken == "garbage":
+        bad = tmp_path / "x.fmu"
+        bad.write_bytes(b"not an fmu")
+        want = ["not a zip archive", str(bad)]
+    else:
+        bad = _cut_binary(ensure_bus_fmu() if device == "fmu" else ensure_fmu(), tmp_path / "cut.fmu")
+        want = ["truncated", "expected a complete shared library"]
+    r = hil("run", "--trials", "1", "--set", f"plant.device={device}", "--set", f"{key}={bad}",
+            "--out", tmp_path / "logs", "--name", "x")
+    one_line_error(r, *want)
+    assert not (tmp_path / "logs" / "x.mcap").exists()
