@@ -105,6 +105,8 @@ class FmuNode:
         self._closed = True
         self.in_foreground = False              # serve_forever: the process is the plant
         self._mark: Optional[int] = None        # a bench write to 0x2000 awaiting its answer
+        self._bus_off: list = []                # bus_off faults, acted out by the FMU itself
+        self._off = False
         self.fmu = BusFMU(fmu, params=params, x0=x0, settings=settings)
         try:
             self._bus = canbus.open_bus(self.spec, CONSUMED)
@@ -148,6 +150,10 @@ class FmuNode:
         if python_side:
             refuse("faults", sorted({a.spec.kind for a in python_side}),
                    "encoder, drive and parameter faults are Python hooks of PlantNode")
+        # bus-off the standard's way: the FMU's CAN controller goes bus-off (its can_fault
+        # input; a Status operation, nothing in or out), not frames dropped at the port
+        self._bus_off = [a for a in layer.wire if a.spec.kind == "bus_off"]
+        layer.wire = [a for a in layer.wire if a.spec.kind != "bus_off"]
         layer.node, self.faults = self, layer
         layer.port = self.port = FaultyPort(self.port, layer)
 
@@ -178,7 +184,23 @@ class FmuNode:
             self.port.send_many(frames)
             self.stats["tx"] += len(frames)
 
+    def _can_state(self) -> None:
+        """The FMU's CAN controller bus-off while a bus_off fault fires (see install_faults)."""
+        layer = self.faults
+        on = False
+        for a in self._bus_off:
+            if a.fires(layer.trial, layer.step):
+                on = True
+                if not self._off:
+                    layer.record(a, "bus_off", detail="the FMU's CAN controller is bus-off "
+                                                      "(LS-BUS Status BUS_OFF): nothing in or out")
+        if on != self._off:
+            self._off = on
+            self.fmu.set_can_fault(2 if on else 0)
+
     def _handle(self, fid: int, data: bytes) -> None:
+        if self._bus_off:
+            self._can_state()
         if fid in self._rpdo:
             self._rx += self._transmit(fid, data)
             self.stats["rpdo"] += 1

@@ -217,6 +217,45 @@ def test_a_shipped_wire_fault_scenario_gets_its_verdicts_over_the_network_fmu(tm
     assert r.verdicts and r.ok, [v for v in r.verdicts if not v.ok]
 
 
+def test_bus_off_over_the_network_fmu_is_its_own_can_controller_and_gets_the_same_verdicts(tmp_path):
+    """bus-off the standard's way: the FMU's controller goes bus-off (Status BUS_OFF, nothing
+    in or out), not frames dropped at the port; the shipped scenario's verdicts hold."""
+    import dataclasses
+    from harness.log.analyze import open_log
+    from harness.testing import SUITE, load_scenario, run_scenario
+
+    sc = load_scenario(SUITE / "bus-off.toml")
+    sc = dataclasses.replace(sc, config=sc.config.with_overrides(plant={"device": "fmu"}))
+    r = run_scenario(sc, out_dir=tmp_path)
+    assert r.verdicts and r.ok, [v for v in r.verdicts if not v.ok]
+    injected = [m for _, m in open_log(r.log).topic("/fault/injected")]
+    assert [m["trial"] for m in injected] == [1]
+    assert "LS-BUS Status BUS_OFF" in injected[0]["detail"]
+
+
+def test_the_bus_off_fault_sets_the_fmus_can_state_and_clears_it(monkeypatch):
+    """What the FMU is told, step by step (its Status operations are tested above)."""
+    from can_bridge.device.bus_fmi import BusFMU
+
+    levels = []
+    real = BusFMU.set_can_fault
+    monkeypatch.setattr(BusFMU, "set_can_fault", lambda self, v: (levels.append(v), real(self, v))[1])
+    from can_bridge.rig import PlantProcess
+    from can_bridge.wire.settings import PlantSettings
+
+    node = PlantProcess("virtual:busoff", plant=PlantSettings(device="fmu"),
+                        faults=({"kind": "bus_off", "target": "plant", "steps": "2-3"},)).node()
+    try:
+        assert node.port.layer.wire == []        # not at the port
+        node.faults.new_trial(None, reset=True)
+        for j in range(6):
+            node._handle(codec.SYNC_ID, bytes((j + 1,)))
+            node.faults.on_sync()
+        assert levels == [2, 0]
+    finally:
+        node.close()
+
+
 def test_drive_and_encoder_fault_kinds_are_refused_over_the_network_fmu():
     from can_bridge.rig import PlantProcess
     from can_bridge.wire.settings import PlantSettings
