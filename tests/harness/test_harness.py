@@ -177,9 +177,10 @@ def test_default_config_is_the_paper_task():
 
 
 @pytest.mark.vcan
-def test_vcan_session_with_the_plant_in_another_process(tmp_path, vcan_channel):
+@pytest.mark.parametrize("device", ["python", "fmu"])   # the stand-in, or the LS-BUS network FMU
+def test_vcan_session_with_the_plant_in_another_process(tmp_path, vcan_channel, device):
     cfg = short_config(tmp_path, f"socketcan:{vcan_channel}", output={"name": "vcan"},
-                       method={"max_trials": 2})
+                       method={"max_trials": 2}, plant={"device": device})
     res = Session(cfg, out=quiet).run()
     log = open_log(res.path)
     trials = log.trials()
