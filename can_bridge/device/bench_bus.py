@@ -55,8 +55,12 @@ def time_per_sync(kind: str, syncs: int = 5000, rounds: int = 5) -> dict:
 
 
 def main(syncs: int = 5000) -> int:
+    us = {}
     for kind in ("python", "fmu"):
         r = time_per_sync(kind, syncs)
+        us[kind] = r["us_per_sync"]
         print(f"{kind:>6}: {r['us_per_sync']:7.1f} us per SYNC (median of {len(r['rounds'])} rounds of "
               f"{syncs}; {r['answers_per_sync']:.0f} frames answered per SYNC)")
+    # absolute times move 2x between these machines: the ratio measured in one run holds
+    print(f" ratio: fmu / python {us['fmu'] / us['python']:.2f}")
     return 0
