@@ -167,10 +167,13 @@ class BusFMU:
         n = self._size[0]
         return ctypes.string_at(self._bin[0], n) if n else b""
 
-    def event(self, rx: bytes) -> bytes:
-        """Event Mode at the current time: the operations `rx` in (Rx_Clock), Tx_Data out."""
+    def event(self, rx: bytes, inputs: dict | None = None) -> bytes:
+        """Event Mode at the current time: the Int32 `inputs` {value reference: value} set,
+        the operations `rx` in (Rx_Clock), Tx_Data out."""
         inst = self._inst
         self._check("fmi3EnterEventMode", self._c_event(inst))
+        if inputs:
+            self.set_ints(inputs)
         if rx:
             self._size[0] = len(rx)
             self._bin[0] = ctypes.cast(ctypes.c_char_p(rx), self._u8p)
@@ -207,6 +210,14 @@ class BusFMU:
         """0 none, 1 error passive, 2 bus-off: reported by the FMU's next operations."""
         self._fault[0] = int(level)
         self._check("can_fault", self._c_set_i32(self._inst, self._vr_fault, self._one, self._fault, self._one))
+
+    def set_ints(self, inputs: dict) -> None:
+        """Int32 inputs {value reference: value} (the fault injection inputs)."""
+        from fmpy.fmi3 import fmi3Int32, fmi3ValueReference
+
+        n = len(inputs)
+        vrs, vals = (fmi3ValueReference * n)(*inputs), (fmi3Int32 * n)(*inputs.values())
+        self._check("fmi3SetInt32", self._c_set_i32(self._inst, vrs, ctypes.c_size_t(n), vals, ctypes.c_size_t(n)))
 
     def get_int(self, name: str) -> int:
         from fmpy.fmi3 import fmi3Int32, fmi3ValueReference

@@ -15,9 +15,11 @@ bus terminal, `org.fmi-ls-bus.network-terminal`, members Rx_Data / Rx_Clock / Tx
 Tx_Clock) and the LS-BUS manifest extra/org.fmi-standard.fmi-ls-bus/fmi-ls-manifest.xml.
 
 Value references: time 0; outputs q1..qd3 10..15, tau_applied1..3 20..22, plant_time 23,
-sync_k 24, sync_counter 25, can_status 26, tec 27, dropped_frames 28; the arm's parameters
-100 + index and q0_1..qd0_3 200..205 (as in the first FMU); device settings 300.. (Float64),
-320.. (Int32), 340.. (Boolean); input can_fault 400; the terminal 1001..1004.
+sync_k 24, sync_counter 25, can_status 26, tec 27, dropped_frames 28, drive_error1..3 29..31,
+drive_commanded1..3 32..34;
+the arm's parameters 100 + index and q0_1..qd0_3 200..205 (as in the first FMU); device
+settings 300.. (Float64), 320.. (Int32), 340.. (Boolean); input can_fault 400; the fault
+injection inputs 410..430 (FAULT_INPUTS); the terminal 1001..1004.
 
 Build, staleness (sha256 of every input, the generated headers included) and validation
 follow fmus/build.py and reuse its functions.
@@ -55,6 +57,7 @@ VR_X, VR_TAU, VR_PLANT_TIME = 10, 20, 23
 VR_SYNC_K, VR_SYNC_COUNTER, VR_CAN_STATUS, VR_TEC, VR_DROPPED = 24, 25, 26, 27, 28
 VR_FLOAT, VR_INT, VR_BOOL = 300, 320, 340
 VR_CAN_FAULT = 400
+VR_DRIVE_ERROR, VR_DRIVE_CMD, VR_INJ = 29, 32, 410
 VR_RX_DATA, VR_RX_CLOCK, VR_TX_DATA, VR_TX_CLOCK = 1001, 1002, 1003, 1004
 
 # device settings (fixed parameters): name, default, unit, description; PlantNode's defaults
@@ -78,6 +81,20 @@ BOOLS = (
     ("setpoint_delayed", False, "bench 0x2003: a setpoint acts one period later (CST), else at once"),
     ("reset_available", True, "bench 0x200A: the bench may reset the arm (0x2000)"),
 )
+# fault injection inputs (Int32, discrete, settable in Event Mode), acted out at every SYNC
+# while set; three each (drive / encoder 1..3), in the order of device.h's DeviceFaults
+_INJ = (
+    ("drive_fault", "drive {j}: faults at the SYNC (if not in Fault) with this EMCY code, 0x1000..0xFFFF; 0: none"),
+    ("drive_fault_silent", "drive {j}: 1: that fault without the EMCY (only the statusword shows it)"),
+    ("rogue_enable", "drive {j}: 1: applies and reports rogue_torque{j} whatever it was sent"),
+    ("rogue_torque", "drive {j}: the rogue torque [per mille]"),
+    ("encoder_status_mask", "encoder {j}: SSI status bits set from encoder_status{j} (0x20 OCF, 0x10 COF, "
+                            "0x08 LIN, 0x04 MAG_INC, 0x02 MAG_DEC)"),
+    ("encoder_status", "encoder {j}: the values of the bits in encoder_status_mask{j}"),
+    ("encoder_parity", "encoder {j}: 1: the SSI word's parity bit is wrong"),
+)
+FAULT_INPUTS = tuple((f"{n}{j}", VR_INJ + 3 * k + j - 1, d.format(j=j))
+                     for k, (n, d) in enumerate(_INJ) for j in (1, 2, 3))
 ANSWER_ORDERS = ("arbitration", "encoders-first", "interleaved")
 OUTPUTS = (  # name, type, vr, unit, description
     *((n, "Float64", VR_X + j, "rad" if j < 3 else "rad/s", f"true {'angle' if j < 3 else 'velocity'} of "
@@ -90,6 +107,10 @@ OUTPUTS = (  # name, type, vr, unit, description
     ("can_status", "Int32", VR_CAN_STATUS, None, "CAN node state: 1 error active, 2 error passive, 3 bus-off"),
     ("tec", "Int32", VR_TEC, None, "transmit error count, from Bus Error and Confirm operations"),
     ("dropped_frames", "Int32", VR_DROPPED, None, "frames not transmitted while bus-off"),
+    *((f"drive_error{j + 1}", "Int32", VR_DRIVE_ERROR + j, None,
+       f"drive {j + 1}: its error code 0x603F while in Fault, else 0") for j in range(3)),
+    *((f"drive_commanded{j + 1}", "Int32", VR_DRIVE_CMD + j, None,
+       f"drive {j + 1}: the torque it was sent at the last SYNC, after its limits [per mille]") for j in range(3)),
 )
 
 
@@ -103,7 +124,9 @@ def expected_layout() -> list[tuple[str, int, str, str]]:
     out += [(n, VR_FLOAT + i, "parameter", "Float64") for i, (n, *_) in enumerate(FLOATS)]
     out += [(n, VR_INT + i, "parameter", "Int32") for i, (n, *_) in enumerate(INTS)]
     out += [(n, VR_BOOL + i, "parameter", "Boolean") for i, (n, *_) in enumerate(BOOLS)]
-    out += [("can_fault", VR_CAN_FAULT, "input", "Int32"),
+    out += [("can_fault", VR_CAN_FAULT, "input", "Int32")]
+    out += [(n, vr, "input", "Int32") for n, vr, _ in FAULT_INPUTS]
+    out += [
             (f"{NETWORK}.Rx_Data", VR_RX_DATA, "input", "Binary"),
             (f"{NETWORK}.Rx_Clock", VR_RX_CLOCK, "input", "Clock"),
             (f"{NETWORK}.Tx_Data", VR_TX_DATA, "output", "Binary"),
@@ -139,7 +162,8 @@ def bus_header() -> str:
         f"#define BUS_VR_SYNC_COUNTER {VR_SYNC_COUNTER}", f"#define BUS_VR_CAN_STATUS {VR_CAN_STATUS}",
         f"#define BUS_VR_TEC {VR_TEC}", f"#define BUS_VR_DROPPED {VR_DROPPED}",
         f"#define BUS_VR_FLOAT {VR_FLOAT}", f"#define BUS_VR_INT {VR_INT}", f"#define BUS_VR_BOOL {VR_BOOL}",
-        f"#define BUS_VR_CAN_FAULT {VR_CAN_FAULT}",
+        f"#define BUS_VR_CAN_FAULT {VR_CAN_FAULT}", f"#define BUS_VR_INJ {VR_INJ}",
+        f"#define BUS_VR_DRIVE_ERROR {VR_DRIVE_ERROR}", f"#define BUS_VR_DRIVE_CMD {VR_DRIVE_CMD}",
         f"#define BUS_VR_RX_DATA {VR_RX_DATA}", f"#define BUS_VR_RX_CLOCK {VR_RX_CLOCK}",
         f"#define BUS_VR_TX_DATA {VR_TX_DATA}", f"#define BUS_VR_TX_CLOCK {VR_TX_CLOCK}",
         f"#define BUS_SYNC_ID 0x{codec.SYNC_ID:03X}", f"#define BUS_BENCH_NODE 0x{codec.BENCH_NODE:02X}",
@@ -217,6 +241,9 @@ def model_description_xml(token: str) -> str:
     _var(mv, "Int32", name="can_fault", valueReference=VR_CAN_FAULT, causality="input", variability="discrete",
          start=0, description="bus fault: 0 none, 1 error passive, 2 bus-off (Status operations; "
                               "nothing is sent while bus-off)")
+    for name, vr, desc in FAULT_INPUTS:
+        _var(mv, "Int32", name=name, valueReference=vr, causality="input", variability="discrete",
+             start=0, description=desc)
     rx = _var(mv, "Binary", name=f"{NETWORK}.Rx_Data", valueReference=VR_RX_DATA, causality="input",
               variability="discrete", mimeType=MIME, clocks=VR_RX_CLOCK,
               description="bus operations to the devices")

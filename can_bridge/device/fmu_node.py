@@ -24,8 +24,11 @@ Fault scenarios: the wire's kinds (can_bridge.faults: drop, delay, ..., bus_off)
 work as over PlantNode: the fault layer's port wraps this node's, and its trials are counted
 at the bench's resets and trial marks (SDO writes to 0x2000, as the FMU answers them). What
 the FMU cannot do is refused with a one-line UserError naming the setting: encoder noise,
-start error / velocity, a plant without physics, the encoder, drive and parameter kinds
-(Python hooks of PlantNode). The standard's bus fault is `set_can_fault` (Status operations).
+start error / velocity, a plant without physics, the parameter kind and the encoder and
+drive kinds the FMU has no input for. Those it has (emcy, fault_bit, rogue, status, parity)
+are its fault injection inputs: evaluated with the layer per SYNC, set in that SYNC's Event
+Mode, recorded as the Python kinds record them, cleared after it. The standard's bus fault
+is `set_can_fault` (Status operations).
 """
 from __future__ import annotations
 
@@ -39,7 +42,7 @@ import numpy as np
 
 from can_bridge.device import lsbus
 from can_bridge.device.bus_fmi import BusFMU
-from can_bridge.device.bus_fmu import ANSWER_ORDERS
+from can_bridge.device.bus_fmu import ANSWER_ORDERS, VR_INJ
 from can_bridge.device.plant_node import PlantStep
 from can_bridge.wire import bus as canbus
 from can_bridge.wire import codec
@@ -50,6 +53,9 @@ from plants.errors import UserError
 log = logging.getLogger(__name__)
 
 _POLL = 0.05   # s: longest sleep of the timer thread (stop() latency)
+FMU_KINDS = {"emcy", "fault_bit", "rogue", "status", "parity"}   # the FMU's fault inputs
+_STATUS_BITS = (("ocf", codec.OCF), ("cof", codec.COF), ("lin", codec.LIN), ("mag_inc", codec.MAG_INC),
+                ("mag_dec", codec.MAG_DEC))
 CONSUMED = ((codec.NMT_ID, codec.SYNC_ID, codec.MASTER_HEARTBEAT_ID) + codec.DRIVE_RPDO_IDS
             + tuple(codec.SDO_RX_BASE + n for n in codec.ALL_NODES))
 
@@ -106,6 +112,7 @@ class FmuNode:
         self.in_foreground = False              # serve_forever: the process is the plant
         self._mark: Optional[int] = None        # a bench write to 0x2000 awaiting its answer
         self._bus_off: list = []                # bus_off faults, acted out by the FMU itself
+        self._inject: list = []                 # drive / encoder faults: the FMU's fault inputs
         self._off = False
         self.fmu = BusFMU(fmu, params=params, x0=x0, settings=settings)
         try:
@@ -141,15 +148,17 @@ class FmuNode:
             self._send(self.fmu.event(b""))
 
     def install_faults(self, layer) -> None:
-        """A can_bridge.faults.FaultLayer of wire faults (and kill), before start()."""
+        """A can_bridge.faults.FaultLayer before start(): wire faults (and kill) at the port, bus_off
+        and the kinds in FMU_KINDS as the FMU's inputs; anything else refused."""
         from can_bridge.faults.port import FaultyPort
 
         if self._thread is not None:
             raise RuntimeError("install the fault layer before the FMU node starts")
-        python_side = layer.encoder + layer.drive + layer.params
+        python_side = [a for a in layer.encoder + layer.drive if a.spec.kind not in FMU_KINDS] + layer.params
         if python_side:
             refuse("faults", sorted({a.spec.kind for a in python_side}),
-                   "encoder, drive and parameter faults are Python hooks of PlantNode")
+                   "not modelled in the FMU's devices (its fault inputs: " + ", ".join(sorted(FMU_KINDS)) + ")")
+        self._inject = layer.drive + layer.encoder
         # bus-off the standard's way: the FMU's CAN controller goes bus-off (its can_fault
         # input; a Status operation, nothing in or out), not frames dropped at the port
         self._bus_off = [a for a in layer.wire if a.spec.kind == "bus_off"]
@@ -198,6 +207,54 @@ class FmuNode:
             self._off = on
             self.fmu.set_can_fault(2 if on else 0)
 
+    def _injections(self) -> tuple[dict, list]:
+        """The fault inputs {value reference: value} for this SYNC and what to record after it
+        as the Python kinds record it (the same hook order: drives, then encoders)."""
+        layer, out, rec = self.faults, {}, []
+        trial, step = layer.trial, layer.step
+        for i in range(3):
+            for a in layer.drive:
+                if i not in a.what or not a.fires(trial, step):
+                    continue
+                kind = a.spec.kind
+                if kind == "rogue":
+                    new = int(round(a.spec.param("torque") / codec.TORQUE_UNIT))
+                    out[VR_INJ + 6 + i], out[VR_INJ + 9 + i] = 1, new
+                    rec.append((a, "rogue", new * codec.TORQUE_UNIT, (i, new)))
+                    continue
+                if self.fmu.get_int(f"drive_error{i + 1}"):   # in Fault: nothing happens
+                    continue
+                code = a.spec.param("code")
+                out[VR_INJ + i], out[VR_INJ + 3 + i] = code, int(kind == "fault_bit")
+                rec.append((a, kind, code, f"drive {i + 1}: Fault, code 0x{code:04X}"
+                            + ("" if kind == "emcy" else " (no EMCY)")))
+                break   # the drive is in Fault: the kinds after it do not act (FaultLayer._drive_hook)
+        for j in range(3):
+            for a in layer.encoder:
+                if j not in a.what or not a.fires(trial, step):
+                    continue
+                if a.spec.kind == "parity":
+                    out[VR_INJ + 18 + j] = 1
+                    rec.append((a, "parity", math.nan, f"encoder {j + 1}"))
+                    continue
+                mask, bits, said = out.get(VR_INJ + 12 + j, 0), out.get(VR_INJ + 15 + j, 0), []
+                for name, bit in _STATUS_BITS:
+                    v = a.spec.params.get(name)
+                    if v is not None:
+                        mask, bits = mask | bit, (bits | bit) if v else (bits & ~bit)
+                        said.append(f"{name}={int(v)}")
+                out[VR_INJ + 12 + j], out[VR_INJ + 15 + j] = mask, bits
+                rec.append((a, "status", math.nan, f"encoder {j + 1}: " + " ".join(said)))
+        return out, rec
+
+    def _record(self, rec: list) -> None:
+        """After the SYNC: the records of _injections (a rogue drive's command from the FMU)."""
+        for a, action, value, detail in rec:
+            if isinstance(detail, tuple):
+                i, new = detail
+                detail = f"drive {i + 1}: {new} per mille, commanded {self.fmu.get_int(f'drive_commanded{i + 1}')}"
+            self.faults.record(a, action, value=value, detail=detail)
+
     def _handle(self, fid: int, data: bytes) -> None:
         if self._bus_off:
             self._can_state()
@@ -211,7 +268,13 @@ class FmuNode:
         fmu = self.fmu
         rx, self._rx = self._rx + self._transmit(fid, data), b""
         self._send(fmu.step_to(time.monotonic() - self._t0))
-        tx = fmu.event(rx)
+        inputs = None
+        if self._inject and fid == codec.SYNC_ID:
+            inputs, rec = self._injections()
+        tx = fmu.event(rx, inputs)
+        if inputs:   # one SYNC's worth: cleared after it
+            fmu.set_ints(dict.fromkeys(inputs, 0))
+            self._record(rec)
         if self.faults is not None:   # before the answer leaves, as PlantNode's bench reset
             self._trial_mark(fid, data, tx)
         self._send(tx)

@@ -256,10 +256,10 @@ def test_the_bus_off_fault_sets_the_fmus_can_state_and_clears_it(monkeypatch):
         node.close()
 
 
-def test_drive_and_encoder_fault_kinds_are_refused_over_the_network_fmu():
+def test_drive_and_encoder_fault_kinds_without_an_fmu_input_are_refused_over_the_network_fmu():
     from can_bridge.rig import PlantProcess
     from can_bridge.wire.settings import PlantSettings
 
-    with pytest.raises(UserError, match=r"^faults = \['emcy'\]: "):
+    with pytest.raises(UserError, match=r"^faults = \['gain'\]: "):
         PlantProcess("virtual:refuse", plant=PlantSettings(device="fmu"),
-                     faults=({"kind": "emcy", "target": "drive3"},)).node()
+                     faults=({"kind": "gain", "target": "drive3", "gain": 2.0},)).node()

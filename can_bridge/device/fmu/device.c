@@ -44,7 +44,7 @@ typedef struct {        /* plant_services.PdoChannel */
 typedef struct {        /* cia402.Drive402 + plant_node._DriveIO */
     int state, mode, bit7, internal_limit;
     uint16_t fault_code;
-    int latched, pending, has_rx, rx_cw, rx_target, fresh, armed, consecutive_missed, applied;
+    int latched, pending, has_rx, rx_cw, rx_target, fresh, armed, consecutive_missed, applied, commanded;
     uint32_t missed, rpdo_rx;
     int max_torque;
     uint32_t cycle_us;
@@ -92,6 +92,7 @@ struct Device {
     uint32_t stat_rpdo, stat_bad;
     Emcy emcy[EMCY_MAX];
     int n_emcy;
+    DeviceFaults inj;
     DeviceFrame *q;
     size_t q_head, q_len, q_cap;
 };
@@ -293,7 +294,7 @@ static void flush_emcy(Device *d) {
     d->n_emcy = 0;
 }
 
-static void fault(Device *d, int i, uint16_t code, const char *why) {
+static void fault_(Device *d, int i, uint16_t code, const char *why, int emcy) {
     Drive *r = &d->drives[i];
     if (r->state == CIA402_FAULT) return;
     r->fault_code = code;
@@ -302,8 +303,10 @@ static void fault(Device *d, int i, uint16_t code, const char *why) {
     memmove(r->history + 1, r->history, (OD_ERROR_HISTORY_DEPTH - 1) * sizeof(r->history[0]));
     r->history[0] = code;
     if (r->n_history < OD_ERROR_HISTORY_DEPTH) r->n_history++;
-    queue_emcy(d, NODE_ID[i], code, error_register(code), why);
+    if (emcy) queue_emcy(d, NODE_ID[i], code, error_register(code), why);
 }
+
+static void fault(Device *d, int i, uint16_t code, const char *why) { fault_(d, i, code, why, 1); }
 
 static void controlword(Device *d, int i, int cw) {
     Drive *r = &d->drives[i];
@@ -915,10 +918,11 @@ static int angle_to_counts(double q, double offset) {
     return (int)c;
 }
 
-static void encoder_frame(int angle, int counter, uint8_t out[4]) {
-    uint32_t w17 = (uint32_t)angle << 5 | CO_OCF >> 1, par = 0, v;
+/* status: the word's status bits (CO_OCF ...); bad_parity: the parity bit inverted */
+static void encoder_frame(int angle, uint32_t status, int bad_parity, int counter, uint8_t out[4]) {
+    uint32_t w17 = (uint32_t)angle << 5 | (status & 0x3Eu) >> 1, par = 0, v;
     for (v = w17; v; v >>= 1) par ^= v & 1;    /* even parity over the 17 bits */
-    le32(out, ((w17 << 1) | par) | (uint32_t)counter << 24);
+    le32(out, ((w17 << 1) | (par ^ (bad_parity ? 1u : 0u))) | (uint32_t)counter << 24);
 }
 
 static void on_sync(Device *d, int counter) {
@@ -957,7 +961,14 @@ static void on_sync(Device *d, int counter) {
         r->internal_limit = cmd > m || cmd < -m;
         cmd = cmd > m ? m : (cmd < -m ? -m : cmd);
         if (!torque_enabled(r)) cmd = 0;
-        r->applied = cmd;
+        r->applied = r->commanded = cmd;
+        if (d->inj.fault_code[i] && r->state != CIA402_FAULT) {   /* kinds.Emcy, FaultBit */
+            fault_(d, i, (uint16_t)d->inj.fault_code[i], "injected", !d->inj.fault_silent[i]);
+            cmd = 0;
+        } else if (d->inj.rogue_on[i]) {                           /* kinds.Rogue */
+            cmd = d->inj.rogue[i];
+            r->applied = cmd;
+        }
         tau[i] = cmd * (CO_RATED_TORQUE_MNM * 1e-6);   /* codec.TORQUE_UNIT */
     }
     if (d->fresh) {
@@ -975,8 +986,11 @@ static void on_sync(Device *d, int counter) {
     }
     memcpy(d->tau, tau, sizeof(tau));
 
-    for (i = 0; i < 3; i++)
-        encoder_frame(angle_to_counts(d->x[i], d->cfg.encoder_offsets[i]), counter, d->enc[i]);
+    for (i = 0; i < 3; i++) {   /* kinds.Status, Parity */
+        uint32_t m = (uint32_t)d->inj.status_mask[i];
+        encoder_frame(angle_to_counts(d->x[i], d->cfg.encoder_offsets[i]),
+                      (CO_OCF & ~m) | ((uint32_t)d->inj.status[i] & m), d->inj.parity[i], counter, d->enc[i]);
+    }
     d->have_enc = 1;
     for (i = 0; i < 3; i++) {
         if (d->nodes[3 + i].nmt == CO_NMT_OPERATIONAL) {
@@ -1203,6 +1217,14 @@ void device_fault(Device *d, int drive, uint16_t code) {
     fault(d, drive - 1, code, "injected");
     flush_emcy(d);
 }
+
+void device_set_faults(Device *d, const DeviceFaults *f) { d->inj = *f; }
+
+int device_drive_error(const Device *d, int i) {
+    return d->drives[i].state == CIA402_FAULT ? d->drives[i].fault_code : 0;
+}
+
+int device_drive_commanded(const Device *d, int i) { return d->drives[i].commanded; }
 
 double device_plant_time(const Device *d) { return 0.0 + (double)d->k * d->cfg.period; }
 

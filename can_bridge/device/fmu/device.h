@@ -33,6 +33,19 @@ typedef struct {
 
 typedef struct Device Device;
 
+/* Fault injection inputs, acted out at each SYNC while set (where plant_node.py's
+ * drive_hook and Encoders.hook act). Per drive i / encoder i (0..2). */
+typedef struct {
+    int32_t fault_code[3];    /* drive faults (if not in Fault) with this EMCY code; 0: none */
+    int32_t fault_silent[3];  /* 1: that fault without the EMCY (statusword only) */
+    int32_t rogue_on[3];      /* 1: the drive applies and reports rogue[i] whatever it was sent */
+    int32_t rogue[3];         /* per mille */
+    int32_t status_mask[3];   /* SSI status bits overridden (0x20 OCF .. 0x02 MAG_DEC) */
+    int32_t status[3];        /* their values */
+    int32_t parity[3];        /* 1: the parity bit is wrong */
+} DeviceFaults;
+#define DEVICE_N_FAULTS 21
+
 /* A frame on the bus: 11-bit id, 0..8 data bytes. */
 typedef struct { uint32_t id; uint8_t len; uint8_t data[8]; } DeviceFrame;
 
@@ -61,6 +74,12 @@ void device_truth(const Device *d, double x[ARM_NX], double tau[ARM_NU]);
 void device_set_arm(Device *d, const ArmConst *arm);
 /* Fault injection from the importer's side: drive 1..3 faults with EMCY code. */
 void device_fault(Device *d, int drive, uint16_t code);
+/* The fault inputs from now on (copied). */
+void device_set_faults(Device *d, const DeviceFaults *f);
+/* Drive i (0..2): its error code 0x603F while in Fault, else 0. */
+int device_drive_error(const Device *d, int i);
+/* Drive i: the torque it was sent at the last SYNC, after its own limits [per mille]. */
+int device_drive_commanded(const Device *d, int i);
 /* The plant's time [s]: SYNC steps since the last reset times the period (bench 0x2004). */
 double device_plant_time(const Device *d);
 /* SYNCs since the last bench reset (0: the sample-only SYNC) and the last SYNC's counter. */

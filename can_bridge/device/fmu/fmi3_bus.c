@@ -18,7 +18,8 @@
  * confinement, simplified: +8 as sender, +1 as receiver, +8 more for the primary error
  * flag; Confirm counts TEC down); the input can_fault forces error passive (1) or bus-off
  * (2). Every change is reported as a Status operation; while bus-off nothing is transmitted
- * (the device's frames are dropped and counted). Refused calls return fmi3Error with a
+ * (the device's frames are dropped and counted). The fault injection inputs (drive faults,
+ * rogue torque, encoder status and parity) act at every SYNC while set. Refused calls return fmi3Error with a
  * log message and leave the instance usable.
  */
 #include <math.h>
@@ -46,6 +47,7 @@ typedef struct {
     int32_t i[BUS_N_INT];      /* BUS_I_* */
     int32_t b[BUS_N_BOOL];     /* BUS_B_* (fmi3Boolean as int) */
     int32_t can_fault;         /* 0 none, 1 error passive, 2 bus-off */
+    DeviceFaults inj;          /* the fault injection inputs (BUS_VR_INJ.., device.h order) */
 } Settings;
 
 typedef struct {
@@ -140,6 +142,7 @@ static void handle_rx(Instance *S) {
     size_t pos = 0;
     LsBusOp op;
     int r;
+    device_set_faults(S->dev, &S->s.inj);
     while ((r = lsbus_next(S->rx.p, S->rx.n, &pos, &op)) != 0) {
         if (r < 0) {
             logf_(S, fmi3Warning, "Rx_Data: %u bytes are not a bus operation (Format Error sent)",
@@ -585,6 +588,15 @@ fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueReference vrs[],
     return fmi3OK;
 }
 
+/* DeviceFaults field by value reference: 3 per field, in device.h's order. */
+static int32_t *inj_slot(Instance *S, fmi3ValueReference vr) {
+    int32_t *f[7];
+    const unsigned k = vr - BUS_VR_INJ;
+    f[0] = S->s.inj.fault_code; f[1] = S->s.inj.fault_silent; f[2] = S->s.inj.rogue_on;
+    f[3] = S->s.inj.rogue; f[4] = S->s.inj.status_mask; f[5] = S->s.inj.status; f[6] = S->s.inj.parity;
+    return &f[k / 3][k % 3];
+}
+
 fmi3Status fmi3GetInt32(fmi3Instance instance, const fmi3ValueReference vrs[], size_t nvr,
                         fmi3Int32 values[], size_t nValues) {
     Instance *S = (Instance *)instance;
@@ -598,6 +610,11 @@ fmi3Status fmi3GetInt32(fmi3Instance instance, const fmi3ValueReference vrs[], s
         const fmi3ValueReference vr = vrs[i];
         if (vr >= BUS_VR_INT && vr < BUS_VR_INT + BUS_N_INT) values[i] = S->s.i[vr - BUS_VR_INT];
         else if (vr == BUS_VR_CAN_FAULT) values[i] = S->s.can_fault;
+        else if (vr >= BUS_VR_INJ && vr < BUS_VR_INJ + DEVICE_N_FAULTS) values[i] = *inj_slot(S, vr);
+        else if (vr >= BUS_VR_DRIVE_ERROR && vr < BUS_VR_DRIVE_ERROR + 3)
+            values[i] = running(S) ? device_drive_error(S->dev, (int)(vr - BUS_VR_DRIVE_ERROR)) : 0;
+        else if (vr >= BUS_VR_DRIVE_CMD && vr < BUS_VR_DRIVE_CMD + 3)
+            values[i] = running(S) ? device_drive_commanded(S->dev, (int)(vr - BUS_VR_DRIVE_CMD)) : 0;
         else if (vr == BUS_VR_CAN_STATUS) values[i] = S->state;
         else if (vr == BUS_VR_TEC) values[i] = S->tec;
         else if (vr == BUS_VR_DROPPED) values[i] = S->dropped;
@@ -615,6 +632,16 @@ fmi3Status fmi3GetInt32(fmi3Instance instance, const fmi3ValueReference vrs[], s
 }
 
 static int32_t *int_slot(Instance *S, fmi3ValueReference vr, int32_t v) {
+    if (vr >= BUS_VR_INJ && vr < BUS_VR_INJ + DEVICE_N_FAULTS) {
+        const unsigned k = (vr - BUS_VR_INJ) / 3;   /* the field of DeviceFaults */
+        if (S->mode == MODE_TERMINATED) return NULL;
+        if ((k == 0 && (v < 0 || v > 0xFFFF)) || ((k == 1 || k == 2 || k == 6) && (v < 0 || v > 1))
+            || (k == 3 && (v < -32768 || v > 32767)) || ((k == 4 || k == 5) && (v & ~0x3E))) {
+            logf_(S, fmi3Error, "fmi3SetInt32: value reference %u: %d is out of its range", vr, (int)v);
+            return NULL;
+        }
+        return inj_slot(S, vr);
+    }
     if (vr == BUS_VR_CAN_FAULT) {
         if (S->mode == MODE_TERMINATED) return NULL;
         if (v < 0 || v > 2) {
