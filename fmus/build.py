@@ -329,7 +329,6 @@ def _compile(unzipdir: Path, cmake_dir: Path, log: Path) -> None:
 
 def _build(sources: Path, output: Path, work_dir: Path, digest: str) -> None:
     import fmpy
-    from fmpy.validation import validate_fmu
 
     token = "{" + str(uuid.UUID(hex=digest[:32])) + "}"
     unzipdir, cmake_dir, log = work_dir / "fmu", work_dir / "cmake", work_dir / "build.log"
@@ -354,6 +353,14 @@ def _build(sources: Path, output: Path, work_dir: Path, digest: str) -> None:
     if not binary.is_file():
         raise UserError(f"FMU build produced no binary {binary} (full log: {log})")
 
+    package(unzipdir, output, work_dir, "FMU")
+
+
+def package(unzipdir: Path, output: Path, work_dir: Path, what: str) -> None:
+    """Zip a built FMU's folder to `output`, validated by FMPy first; `output` appears whole
+    or not at all (written beside, then renamed)."""
+    from fmpy.validation import validate_fmu
+
     output.parent.mkdir(parents=True, exist_ok=True)
     tmp = work_dir / f"{output.name}.tmp-{os.getpid()}"  # same file system, git-ignored if left behind
     try:
@@ -363,7 +370,7 @@ def _build(sources: Path, output: Path, work_dir: Path, digest: str) -> None:
                     zf.write(path, path.relative_to(unzipdir).as_posix())
         problems = validate_fmu(str(tmp))
         if problems:
-            raise UserError(f"built FMU fails validation: {problems[0]}"
+            raise UserError(f"built {what} fails validation: {problems[0]}"
                             + (f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""))
         os.replace(tmp, output)
     finally:

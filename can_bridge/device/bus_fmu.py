@@ -27,12 +27,10 @@ follow fmus/build.py and reuse its functions.
 from __future__ import annotations
 
 import hashlib
-import os
 import shutil
 import time
 import uuid
 import xml.etree.ElementTree as ET
-import zipfile
 from pathlib import Path
 
 import fmus.build as fb
@@ -367,7 +365,6 @@ def inputs_hash(generated: dict[str, str] | None = None) -> str:
 
 def _build(output: Path, work_dir: Path, digest: str, generated: dict[str, str]) -> None:
     import fmpy
-    from fmpy.validation import validate_fmu
 
     token = "{" + str(uuid.UUID(hex=digest[:32])) + "}"
     unzipdir, cmake_dir, log = work_dir / "fmu", work_dir / "cmake", work_dir / "build.log"
@@ -395,20 +392,7 @@ def _build(output: Path, work_dir: Path, digest: str, generated: dict[str, str])
     binary = unzipdir / "binaries" / fmpy.platform_tuple / (MODEL_IDENTIFIER + fmpy.sharedLibraryExtension)
     if not binary.is_file():
         raise UserError(f"bus FMU build produced no binary {binary} (full log: {log})")
-    output.parent.mkdir(parents=True, exist_ok=True)
-    tmp = work_dir / f"{output.name}.tmp-{os.getpid()}"
-    try:
-        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as zf:
-            for path in sorted(unzipdir.rglob("*")):
-                if path.is_file():
-                    zf.write(path, path.relative_to(unzipdir).as_posix())
-        problems = validate_fmu(str(tmp))
-        if problems:
-            raise UserError(f"built bus FMU fails validation: {problems[0]}"
-                            + (f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""))
-        os.replace(tmp, output)
-    finally:
-        tmp.unlink(missing_ok=True)
+    fb.package(unzipdir, output, work_dir, "bus FMU")
 
 
 def build_bus_fmu_report(force: bool = False, *, output: Path | None = None,
