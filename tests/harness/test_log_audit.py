@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 import threading
+from collections import Counter
 from pathlib import Path
 
 import can
@@ -126,32 +127,44 @@ def test_vcan_log_equals_an_independent_recording_of_the_bus(tmp_path, vcan_chan
     try:
         res = Session(short(tmp_path, f"socketcan:{vcan_channel}", "vcan-audit"),
                       out=lambda *_: None).run()
-        # the recorder has caught up when it holds the log's last frame as often as the
-        # log does (a paused guest delivers late; a fixed sleep missed a final heartbeat)
-        last = [(f["id"], tuple(f["data"])) for f in frames_of(open_log(res.path))]
-        want = last.count(last[-1])
+        # the recorder has caught up when it holds every logged frame as often as the log
+        # does (a paused guest delivers late; a fixed sleep missed a final heartbeat)
+        logged = [(f["id"], tuple(f["data"])) for f in frames_of(open_log(res.path))]
 
         def caught_up():
             rows = [tuple(json.loads(x)) for x in rec_file.read_text().splitlines() if x.strip()]
-            return sum((i, tuple(d)) == last[-1] for i, d in rows) >= want
+            return _cover([(i, tuple(d)) for i, d in rows], logged)[1] is not None
         wait_for(caught_up, timeout=30, poll=0.05)
     finally:
         recorder.terminate()
         recorder.wait(10)
     bus_frames = [tuple(json.loads(line)) for line in rec_file.read_text().splitlines()]
-    log = open_log(res.path)
-    logged = [(f["id"], tuple(f["data"])) for f in frames_of(log)]
-    # the session's own frames: from the controller's connect to its close; the plant's
-    # boot-up and the heartbeats before the controller opened its sockets are not its to log
     seen = [(i, tuple(d)) for i, d in bus_frames]
-    first, lastf = logged[0], logged[-1]
-    start = seen.index(first)
-    end = len(seen) - 1 - seen[::-1].index(lastf)
+    start, end = _cover(seen, logged)
+    assert end is not None, "the recording lacks frames the log holds"
     window = seen[start:end + 1]
-    from collections import Counter
     extra, missing = Counter(logged) - Counter(window), Counter(window) - Counter(logged)
     assert not extra and not missing, (len(window), len(logged), sorted(extra.items())[:8],
                                        sorted(missing.items())[:8])
+
+
+def _cover(seen: list, logged: list) -> tuple[int, int | None]:
+    """The session's stretch of the recording: from the log's first frame (the controller's
+    connect; the plant's boot-up and earlier heartbeats are not its to log) to where the
+    recording holds every logged frame as often as the log. Not to the log's last frame: the
+    log's order is not the wire's for frames of other threads (heartbeats, appended after the
+    loop's own), so a final heartbeat burst may end the log in another order than the wire."""
+    start = seen.index(logged[0]) if logged[0] in seen else 0
+    need = Counter(logged)
+    left = len(logged)
+    for k in range(start, len(seen)):
+        f = seen[k]
+        if need[f] > 0:
+            need[f] -= 1
+            left -= 1
+            if not left:
+                return start, k
+    return start, None
 
 
 RECORDER = r"""
