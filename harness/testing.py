@@ -15,6 +15,7 @@ later. Exit status: 0 if every expectation passed, 1 otherwise (2: a bad file or
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 import itertools
 import os
@@ -26,7 +27,7 @@ import time
 from typing import Optional
 from xml.etree import ElementTree as ET
 
-from harness.config import SECTIONS, ConfigError, from_dict, read_toml
+from harness.config import SECTIONS, ConfigError, from_dict, parse_sets, read_toml
 from harness.log.analyze import open_log
 from harness.outputs import name_problem, output_file, prepare_outputs, report_stream, write_json
 from harness.session import Session, Terminated, threading_main
@@ -256,6 +257,8 @@ def register(sub) -> None:
     p.add_argument("--junit", metavar="FILE", help="write a JUnit XML report")
     p.add_argument("--json", metavar="FILE", help="write the verdicts as JSON (- for stdout)")
     p.add_argument("--judge", metavar="LOG", help="judge this log with the (one) scenario instead of running it")
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="override one field in every scenario, e.g. --set plant.device=fmu (repeatable)")
     p.add_argument("--list", action="store_true", help="list the scenarios and their faults, run nothing")
     p.add_argument("-v", "--verbose", action="store_true", help="show each session's output")
     p.add_argument("--overwrite", action="store_true",
@@ -277,6 +280,11 @@ def check_log_names(scenarios: list[Scenario], out_dir: str | Path, overwrite: b
 def cmd_test(args) -> int:
     prepare_outputs(args.junit, args.json)
     scenarios = collect(args.scenarios)
+    sets = parse_sets(args.set)
+    if sets:
+        if "output" in sets:
+            raise UserError("--set output.*: set by the runner (hil test --out)")
+        scenarios = [dataclasses.replace(s, config=s.config.with_overrides(**sets)) for s in scenarios]
     if args.select:
         scenarios = [s for s in scenarios if args.select in s.name]
         if not scenarios:

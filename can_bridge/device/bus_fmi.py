@@ -167,13 +167,20 @@ class BusFMU:
         n = self._size[0]
         return ctypes.string_at(self._bin[0], n) if n else b""
 
-    def event(self, rx: bytes, inputs: dict | None = None) -> bytes:
-        """Event Mode at the current time: the Int32 `inputs` {value reference: value} set,
-        the operations `rx` in (Rx_Clock), Tx_Data out."""
+    def event(self, rx: bytes, inputs: dict | None = None, params: dict | None = None) -> bytes:
+        """Event Mode at the current time: the Int32 `inputs` {value reference: value} and the
+        arm's tunable `params` {name: value} (from the next bench reset on) set, the
+        operations `rx` in (Rx_Clock), Tx_Data out."""
         inst = self._inst
         self._check("fmi3EnterEventMode", self._c_event(inst))
         if inputs:
             self.set_ints(inputs)
+        if params:
+            try:
+                self.set_params(params)
+            except UserError:   # refused as a whole: back to Step Mode, nothing taken
+                self._c_step_mode(inst)
+                raise
         if rx:
             self._size[0] = len(rx)
             self._bin[0] = ctypes.cast(ctypes.c_char_p(rx), self._u8p)
@@ -218,6 +225,22 @@ class BusFMU:
         n = len(inputs)
         vrs, vals = (fmi3ValueReference * n)(*inputs), (fmi3Int32 * n)(*inputs.values())
         self._check("fmi3SetInt32", self._c_set_i32(self._inst, vrs, ctypes.c_size_t(n), vals, ctypes.c_size_t(n)))
+
+    def set_params(self, params: dict) -> None:
+        """The arm's parameters {name: value}, all in one call (the FMU checks them as a whole)."""
+        from fmpy.fmi1 import FMICallException
+
+        unknown = sorted(set(params) - set(PARAMETER_NAMES))
+        if unknown:
+            raise UserError(f"unknown FMU parameter {unknown[0]!r}; known: " + ", ".join(PARAMETER_NAMES))
+        try:
+            self.slave.setFloat64([self.variables[n].valueReference for n in params],
+                                  [float(v) for v in params.values()])
+        except FMICallException:
+            self._check("arm parameters " + ", ".join(params), 3)
+
+    def get_param(self, name: str) -> float:
+        return self.slave.getFloat64([self.variables[name].valueReference])[0]
 
     def get_int(self, name: str) -> int:
         from fmpy.fmi3 import fmi3Int32, fmi3ValueReference

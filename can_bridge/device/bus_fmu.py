@@ -17,7 +17,8 @@ Tx_Clock) and the LS-BUS manifest extra/org.fmi-standard.fmi-ls-bus/fmi-ls-manif
 Value references: time 0; outputs q1..qd3 10..15, tau_applied1..3 20..22, plant_time 23,
 sync_k 24, sync_counter 25, can_status 26, tec 27, dropped_frames 28, drive_error1..3 29..31,
 drive_commanded1..3 32..34;
-the arm's parameters 100 + index and q0_1..qd0_3 200..205 (as in the first FMU); device
+the arm's parameters 100 + index (tunable: they take effect at the next
+bench reset) and q0_1..qd0_3 200..205 (as in the first FMU); device
 settings 300.. (Float64), 320.. (Int32), 340.. (Boolean); input can_fault 400; the fault
 injection inputs 410..430 (FAULT_INPUTS); the terminal 1001..1004.
 
@@ -221,8 +222,9 @@ def model_description_xml(token: str) -> str:
              variability="discrete", initial="calculated", unit=unit)
     defaults = TRUE.as_dict()
     for i, p in enumerate(PARAMETERS):
-        _var(mv, "Float64", name=p.name, valueReference=fb.VR_PARAM + i, description=p.description,
-             causality="parameter", variability="fixed", initial="exact", unit=p.unit, start=fb._num(defaults[p.name]))
+        _var(mv, "Float64", name=p.name, valueReference=fb.VR_PARAM + i,
+             description=p.description + " (tunable in Event Mode: from the next bench reset on)",
+             causality="parameter", variability="tunable", initial="exact", unit=p.unit, start=fb._num(defaults[p.name]))
     for j, name in enumerate(fb.START_NAMES):
         _var(mv, "Float64", name=name, valueReference=fb.VR_Q0 + j, causality="parameter", variability="fixed",
              description=f"bench x0 (0x2001): start {'angle' if j < 3 else 'angular velocity'} of joint {j % 3 + 1}",

@@ -24,10 +24,12 @@ Fault scenarios: the wire's kinds (can_bridge.faults: drop, delay, ..., bus_off)
 work as over PlantNode: the fault layer's port wraps this node's, and its trials are counted
 at the bench's resets and trial marks (SDO writes to 0x2000, as the FMU answers them). What
 the FMU cannot do is refused with a one-line UserError naming the setting: encoder noise,
-start error / velocity, a plant without physics, the parameter kind and the encoder and
-drive kinds the FMU has no input for. Those it has (emcy, fault_bit, rogue, status, parity)
-are its fault injection inputs: evaluated with the layer per SYNC, set in that SYNC's Event
-Mode, recorded as the Python kinds record them, cleared after it. The standard's bus fault
+start error / velocity, a plant without physics, and the encoder and drive kinds the FMU
+has no input for. Those it has (emcy, fault_bit, rogue, status, parity) are its fault
+injection inputs: evaluated with the layer per SYNC, set in that SYNC's Event Mode,
+recorded as the Python kinds record them, cleared after it. The parameter kind (a payload
+change) sets the FMU's tunable arm parameters in the Event Mode of the reset request, so
+that the reset takes them. The standard's bus fault
 is `set_can_fault` (Status operations).
 """
 from __future__ import annotations
@@ -49,6 +51,7 @@ from can_bridge.wire import codec
 from can_bridge.wire.ports import make_port
 from can_bridge.wire.settings import AnswerOrder, SetpointTiming
 from plants.errors import UserError
+from plants.params import TRUE
 
 log = logging.getLogger(__name__)
 
@@ -96,6 +99,8 @@ class FmuNode:
                     "setpoint_delayed": timing == SetpointTiming.DELAYED, "reset_available": bool(reset),
                     **{f"encoder_offset{j + 1}": offsets[j] for j in range(3)}}
         self.period = float(period)
+        # the arm's, all of them, as of the last bench reset (a reset sets them all)
+        self.params = {**TRUE.as_dict(), **(params or {})}
         self.faults = None                     # no Python-side fault layer (see can_bridge.rig)
         self.step_callbacks: list[Callable[[PlantStep], None]] = [on_step] if on_step else []
         self.stats = {"sync": 0, "rpdo": 0, "events": 0, "rx": 0, "tx": 0, "error_frames": 0}
@@ -154,7 +159,7 @@ class FmuNode:
 
         if self._thread is not None:
             raise RuntimeError("install the fault layer before the FMU node starts")
-        python_side = [a for a in layer.encoder + layer.drive if a.spec.kind not in FMU_KINDS] + layer.params
+        python_side = [a for a in layer.encoder + layer.drive if a.spec.kind not in FMU_KINDS]
         if python_side:
             refuse("faults", sorted({a.spec.kind for a in python_side}),
                    "not modelled in the FMU's devices (its fault inputs: " + ", ".join(sorted(FMU_KINDS)) + ")")
@@ -166,16 +171,24 @@ class FmuNode:
         layer.node, self.faults = self, layer
         layer.port = self.port = FaultyPort(self.port, layer)
 
+    @staticmethod
+    def _bench_mark(fid: int, data: bytes) -> Optional[int]:
+        """The value of an expedited SDO download to the bench's 0x2000:0, else None."""
+        if fid == codec.SDO_RX_BASE + codec.BENCH_NODE:
+            if len(data) == 8 and data[0] & 0xE2 == 0x22 and data[1:4] == b"\x00\x20\x00":
+                return data[4]
+        return None
+
     def _trial_mark(self, fid: int, data: bytes, tx: bytes) -> None:
         """The bench's 0x2000 (1: reset, 2: a trial without one), once the FMU accepted it."""
-        if fid == codec.SDO_RX_BASE + codec.BENCH_NODE:   # expedited download to 0x2000:0
-            ok = len(data) == 8 and data[0] & 0xE2 == 0x22 and data[1:4] == b"\x00\x20\x00"
-            self._mark = data[4] if ok else None
+        if fid == codec.SDO_RX_BASE + codec.BENCH_NODE:
+            self._mark = self._bench_mark(fid, data)
         if self._mark is not None:
             for i, d in lsbus.frames(tx):
                 if i == codec.SDO_TX_BASE + codec.BENCH_NODE and d[1:3] == b"\x00\x20":
                     if d[0] == 0x60 and self._mark in (1, 2):
-                        self.faults.new_trial(None, reset=self._mark == 1)
+                        # the layer's param kinds set self.params (already in the FMU)
+                        self.faults.new_trial(self, reset=self._mark == 1)
                     self._mark = None
 
     def snapshot_stats(self) -> dict:
@@ -271,7 +284,12 @@ class FmuNode:
         inputs = None
         if self._inject and fid == codec.SYNC_ID:
             inputs, rec = self._injections()
-        tx = fmu.event(rx, inputs)
+        params = None
+        if self.faults is not None and self.faults.params and self._bench_mark(fid, data) == 1:
+            # a reset request: the next trial's parameters go in first, so that this reset
+            # takes them (the FMU's arm parameters are tunable up to the reset)
+            params = self.faults.next_params(self.params)
+        tx = fmu.event(rx, inputs, params)
         if inputs:   # one SYNC's worth: cleared after it
             fmu.set_ints(dict.fromkeys(inputs, 0))
             self._record(rec)

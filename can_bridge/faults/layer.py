@@ -4,6 +4,7 @@ encoder and drive hooks, FMU parameters at the reset)."""
 from __future__ import annotations
 
 import collections
+import copy
 import json
 import math
 import os
@@ -167,6 +168,19 @@ class FaultLayer:
         self._next += 1
         return self.step
 
+    def next_params(self, base: dict) -> dict:
+        """The parameters the next bench reset gives (`base` until the first), changing nothing:
+        a plant that must know them before it resets (the network FMU) asks first; the reset's
+        own new_trial then gives the same values (the kinds' draws are seeded per trial)."""
+        trial = self.trial + 1
+        shadow = _Shadow(trial)
+        params = dict(getattr(self, "_base_params", base))
+        for a in self.params:
+            b = copy.copy(a)
+            b.new_trial(trial)
+            a.kind.at_reset(b, shadow, params, TRUE)
+        return params
+
     def _apply_params(self, plant) -> None:
         if not hasattr(self, "_base_params"):
             self._base_params = dict(plant.params)
@@ -204,6 +218,16 @@ class FaultLayer:
             self.recorder.close()
             os.kill(os.getpid(), signal.SIGKILL)
         self.node._stop.set()     # in-process: the plant answers nothing more
+
+
+class _Shadow:
+    """What a kind's at_reset reads of the layer, for next_params: the trial; no records."""
+
+    def __init__(self, trial: int) -> None:
+        self.trial = trial
+
+    def record(self, *args, **kwargs) -> None:
+        pass
 
 
 class _FaultyPlant:

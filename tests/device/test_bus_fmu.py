@@ -263,3 +263,41 @@ def test_drive_and_encoder_fault_kinds_without_an_fmu_input_are_refused_over_the
     with pytest.raises(UserError, match=r"^faults = \['gain'\]: "):
         PlantProcess("virtual:refuse", plant=PlantSettings(device="fmu"),
                      faults=({"kind": "gain", "target": "drive3", "gain": 2.0},)).node()
+
+
+def test_the_arm_parameters_are_tunable_in_event_mode_and_taken_at_the_next_bench_reset(fmu_path):
+    """A payload change between trials: set in Event Mode, the physics keep the old arm until
+    the bench reset (0x2000 = 1), then move as an FMU instantiated with the new value does."""
+    x0 = [0.3, -0.2, 0.1, 1.0, -0.5, 0.8]
+    reset = lsbus.transmit(codec.SDO_RX_BASE + codec.BENCH_NODE, bytes([0x2F, 0, 0x20, 0, 1, 0, 0, 0]))
+
+    def started(**kw):
+        f = BusFMU(fmu_path, x0=x0, **kw)
+        f.event(lsbus.transmit(codec.NMT_ID, bytes([codec.NMT_START, 0])))
+        return f
+
+    def free_motion(f, n=40):   # no drive enabled: the arm swings from x0
+        out = []
+        for k in range(n):
+            f.event(lsbus.transmit(codec.SYNC_ID, bytes([k + 1])))
+            out.append(f.truth()[0])
+        return np.array(out)
+
+    a, b, c = started(), started(), None
+    try:
+        m = b.get_param("m_ee")
+        ref = free_motion(a)
+        with pytest.raises(UserError, match="m_ee = -1 must be"):      # checked, nothing taken
+            b.event(b"", params={"m_ee": -1.0})
+        with pytest.raises(UserError, match="tunable parameter; set it in Initialization Mode or Event Mode"):
+            b.set_params({"m_ee": 3 * m})
+        b.event(b"", params={"m_ee": 3 * m})
+        assert np.array_equal(free_motion(b), ref)                    # the old arm until the reset
+        assert [i for i, d in lsbus.frames(b.event(reset)) if d[0] == 0x60] == [codec.SDO_TX_BASE + codec.BENCH_NODE]
+        heavy = free_motion(b)
+        c = started(params={"m_ee": 3 * m})
+        assert np.array_equal(heavy, free_motion(c)) and np.abs(heavy - ref).max() > 1e-3
+    finally:
+        for f in (a, b, c):
+            if f is not None:
+                f.close()

@@ -78,10 +78,22 @@ def test_kinds_the_fmu_has_no_input_for_are_refused_in_one_line():
     from can_bridge.rig import PlantProcess
     from can_bridge.wire.settings import PlantSettings
 
-    from plants.params import PARAMETER_NAMES
-
-    for kind, extra in (("bias", {"counts": 3}), ("saturation", {"limit": 0.1}),
-                        ("param", {"name": PARAMETER_NAMES[0], "scale": 2.0})):
+    for kind, extra in (("bias", {"counts": 3}), ("saturation", {"limit": 0.1})):
         with pytest.raises(UserError, match=rf"^faults = \['{kind}'\]: "):
             PlantProcess("virtual:refuse", plant=PlantSettings(device="fmu"),
                          faults=({"kind": kind, **extra},)).node()
+
+
+def test_a_payload_change_over_the_network_fmu_is_the_change_over_plant_node(tmp_path):
+    """The param kind: the FMU's tunable arm parameters, set with the reset request, give the
+    same trials (every hot-path frame, the injection records) and the same verdicts."""
+    from harness.testing import run_scenario
+
+    runs = {}
+    for device in ("python", "fmu"):
+        r = run_scenario(over("payload-change", device), out_dir=tmp_path / device)
+        assert r.verdicts and r.ok, (device, [v for v in r.verdicts if not v.ok])
+        runs[device] = hot_frames(r.log)
+    (hot_py, inj_py), (hot_fmu, inj_fmu) = runs["python"], runs["fmu"]
+    assert [t for t, *_ in inj_fmu] == list(range(6, 12)) and inj_fmu == inj_py
+    assert np.array_equal(hot_fmu[0], hot_py[0]) and np.array_equal(hot_fmu[1], hot_py[1])

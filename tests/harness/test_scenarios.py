@@ -251,3 +251,17 @@ def test_the_console_table_keeps_whole_names():
     sc = Scenario("a-scenario-with-a-long-name", "", None, None, [e])
     text = table([ScenarioResult(sc, None, 1.0, "finished", verdicts=[Verdict(e, PASS, "ok")])], 1.0)
     assert len(e.label) > 44 and e.label in text
+
+
+def test_set_overrides_every_scenario_and_refuses_the_output(tmp_path, capsys):
+    """hil test --set plant.device=fmu: the shipped scenarios over the network FMU (the log's
+    configuration says so); --set output.* is the runner's."""
+    import tomllib
+
+    rc = main(["test", str(SUITE / "drive-fault.toml"), "--set", "plant.device=fmu", "--out", str(tmp_path)])
+    assert rc == 0
+    cfg = tomllib.loads(open_log(tmp_path / "drive-fault.mcap").config_toml())
+    assert cfg["plant"]["device"] == "fmu"
+    assert main(["test", "--list", "--set", "output.dir=x"]) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == \
+        "hil: error: --set output.*: set by the runner (hil test --out)"

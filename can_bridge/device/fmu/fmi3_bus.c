@@ -560,12 +560,43 @@ static double *float_slot(Instance *S, fmi3ValueReference vr) {
         logf_(S, fmi3Error, "fmi3SetFloat64: value reference %u is not a settable Float64", vr);
         return NULL;
     }
-    if (!fixed_ok(S)) {
+    if (vr >= ARM_VR_PARAM && vr < ARM_VR_PARAM + ARM_N_PARAMS) {
+        if (!fixed_ok(S) && S->mode != MODE_EVENT) {
+            logf_(S, fmi3Error, "fmi3SetFloat64: value reference %u is a tunable parameter; set it "
+                  "in Initialization Mode or Event Mode", vr);
+            return NULL;
+        }
+    } else if (!fixed_ok(S)) {
         logf_(S, fmi3Error, "fmi3SetFloat64: value reference %u is a fixed parameter; set it before "
               "fmi3ExitInitializationMode (after fmi3Reset)", vr);
         return NULL;
     }
     return p;
+}
+
+/* The arm's parameters are tunable in Event Mode: checked as a whole, they take effect at
+ * the next bench reset (0x2000 = 1), as a payload changed between two trials would. */
+static int tune_arm(Instance *S, const fmi3ValueReference vrs[], size_t nvr, const fmi3Float64 values[]) {
+    double p[ARM_N_PARAMS];
+    const char *why;
+    ArmConst c;
+    size_t i;
+    int bad, any = 0;
+    memcpy(p, S->s.p, sizeof(p));
+    for (i = 0; i < nvr; i++)
+        if (vrs[i] >= ARM_VR_PARAM && vrs[i] < ARM_VR_PARAM + ARM_N_PARAMS) {
+            p[vrs[i] - ARM_VR_PARAM] = values[i];
+            any = 1;
+        }
+    if (!any || !running(S)) return 0;
+    bad = arm_check_params(p, &why);
+    if (bad >= 0) {
+        logf_(S, fmi3Error, "fmi3SetFloat64: parameter %s = %g %s", arm_param_name[bad], p[bad], why);
+        return -1;
+    }
+    arm_lump(p, &c);
+    device_set_arm(S->dev, &c);
+    return 0;
 }
 
 fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueReference vrs[], size_t nvr,
@@ -584,6 +615,7 @@ fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueReference vrs[],
             return fmi3Error;
         }
     }
+    if (tune_arm(S, vrs, nvr, values)) return fmi3Error;
     for (i = 0; i < nvr; i++) *float_slot(S, vrs[i]) = values[i];
     return fmi3OK;
 }
