@@ -50,18 +50,13 @@ def ctl(vcan_plant, device_state):
     assert proc.poll() is None, "the plant process died"
 
 
-def counted(c, index, expected, base=0, timeout=10.0):
-    """A bench counter's rise since `base`, once it reaches `expected` or the timeout passes:
-    the plant may still be draining queued frames when asked (its SDO server answers from
-    another socket than the one its SYNCs and setpoints queue on)."""
-    deadline = time.monotonic() + timeout
-    while bench(c, index) - base < expected and time.monotonic() < deadline:
-        time.sleep(0.05)
-    return bench(c, index) - base
-
-
 def rpdos_received(c, rx0, expected, timeout=10.0):
-    return counted(c, 0x2008, expected, rx0, timeout)
+    """The plant's RPDO count since rx0, once it reaches `expected` or the timeout passes:
+    the plant may still be draining the last frames (the shutdown setpoints) when asked."""
+    deadline = time.monotonic() + timeout
+    while bench(c, 0x2008) - rx0 < expected and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return bench(c, 0x2008) - rx0
 
 
 def bench(c, index, fmt="<I"):
@@ -107,9 +102,9 @@ def test_realtime_two_processes(ctl):
     rx0 = when_still(lambda: bench(ctl, 0x2008))   # the last run's shutdown frames drained
     rec = ctl.run(PDStep(T, t_step=0.5), n, x0_hint=X0, timing="realtime")
     assert not rec.aborted, rec.abort_reason
-    # in real time the plant may lag a few SYNCs behind the master (the guest pauses it):
-    # every SYNC is stepped once it has caught up, none lost
-    assert rec.frames_tx["sync"] == n + 1 and counted(ctl, 0x2005, n) == n
+    # in real time the plant may lag a few SYNCs behind (its SDO server answers from
+    # another socket than its SYNCs queue on): every SYNC stepped once it has caught up
+    assert rec.frames_tx["sync"] == n + 1 and when_still(lambda: bench(ctl, 0x2005)) == n
     # every setpoint sent arrived (late ones included); misses are counted, not lost
     expected = rec.frames_tx["rpdo"] + 3
     assert rpdos_received(ctl, rx0, expected) == expected

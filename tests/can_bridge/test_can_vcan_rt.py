@@ -80,13 +80,11 @@ def test_the_kernel_sends_exactly_the_runs_syncs_and_the_loop_uses_their_wire_ti
     assert rec.frames_tx["total"] == n + 1 + rec.frames_tx["rpdo"] + 3   # + the disable RPDOs
     # every step is judged on its own frames: a step whose answer was in time used it
     print(f"\n{int(np.count_nonzero(rec.measured))} of {n + 1} steps measured in time")
-    assert bench(ctl, od.BENCH_STEPS) == n               # the plant stepped once per SYNC
+    # the plant stepped once per SYNC (once it has caught up: under load it lags behind)
+    assert when_still(lambda: bench(ctl, od.BENCH_STEPS)) == n
     sent = [f for f in frames if f[1] != codec.SYNC_ID]
     assert len(sent) == rec.frames_tx["rpdo"] + 3
-    deadline = time.monotonic() + 2.0
-    while bench(ctl, od.BENCH_SETPOINTS_RECEIVED) - rx0 < len(sent) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert bench(ctl, od.BENCH_SETPOINTS_RECEIVED) - rx0 == len(sent)   # every setpoint arrived
+    assert when_still(lambda: bench(ctl, od.BENCH_SETPOINTS_RECEIVED)) - rx0 == len(sent)   # every setpoint arrived
     pe = np.abs(np.diff(ts) - T) * 1e6
     print(f"\nkernel SYNC, {n} steps: {int(rec.miss.sum())} misses "
           f"{rec.summary()['miss_reasons']}; SYNC period error p50 {np.percentile(pe, 50):.0f} us, "
