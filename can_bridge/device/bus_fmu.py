@@ -16,7 +16,7 @@ Tx_Clock) and the LS-BUS manifest extra/org.fmi-standard.fmi-ls-bus/fmi-ls-manif
 
 Value references: time 0; outputs q1..qd3 10..15, tau_applied1..3 20..22, plant_time 23,
 sync_k 24, sync_counter 25, can_status 26, tec 27, dropped_frames 28, drive_error1..3 29..31,
-drive_commanded1..3 32..34;
+drive_commanded1..3 32..34, drive_injected 35;
 the arm's parameters 100 + index (tunable: they take effect at the next
 bench reset) and q0_1..qd0_3 200..205 (as in the first FMU); device
 settings 300.. (Float64), 320.. (Int32), 340.. (Boolean); input can_fault 400; the fault
@@ -56,7 +56,7 @@ VR_X, VR_TAU, VR_PLANT_TIME = 10, 20, 23
 VR_SYNC_K, VR_SYNC_COUNTER, VR_CAN_STATUS, VR_TEC, VR_DROPPED = 24, 25, 26, 27, 28
 VR_FLOAT, VR_INT, VR_BOOL = 300, 320, 340
 VR_CAN_FAULT = 400
-VR_DRIVE_ERROR, VR_DRIVE_CMD, VR_INJ = 29, 32, 410
+VR_DRIVE_ERROR, VR_DRIVE_CMD, VR_INJECTED, VR_INJ = 29, 32, 35, 410
 VR_RX_DATA, VR_RX_CLOCK, VR_TX_DATA, VR_TX_CLOCK = 1001, 1002, 1003, 1004
 
 # device settings (fixed parameters): name, default, unit, description; PlantNode's defaults
@@ -110,6 +110,8 @@ OUTPUTS = (  # name, type, vr, unit, description
        f"drive {j + 1}: its error code 0x603F while in Fault, else 0") for j in range(3)),
     *((f"drive_commanded{j + 1}", "Int32", VR_DRIVE_CMD + j, None,
        f"drive {j + 1}: the torque it was sent at the last SYNC, after its limits [per mille]") for j in range(3)),
+    ("drive_injected", "Int32", VR_INJECTED, None,
+     "bit j-1: drive j went to Fault by its fault input at the last SYNC"),
 )
 
 
@@ -163,6 +165,7 @@ def bus_header() -> str:
         f"#define BUS_VR_FLOAT {VR_FLOAT}", f"#define BUS_VR_INT {VR_INT}", f"#define BUS_VR_BOOL {VR_BOOL}",
         f"#define BUS_VR_CAN_FAULT {VR_CAN_FAULT}", f"#define BUS_VR_INJ {VR_INJ}",
         f"#define BUS_VR_DRIVE_ERROR {VR_DRIVE_ERROR}", f"#define BUS_VR_DRIVE_CMD {VR_DRIVE_CMD}",
+        f"#define BUS_VR_INJECTED {VR_INJECTED}",
         f"#define BUS_VR_RX_DATA {VR_RX_DATA}", f"#define BUS_VR_RX_CLOCK {VR_RX_CLOCK}",
         f"#define BUS_VR_TX_DATA {VR_TX_DATA}", f"#define BUS_VR_TX_CLOCK {VR_TX_CLOCK}",
         f"#define BUS_SYNC_ID 0x{codec.SYNC_ID:03X}", f"#define BUS_BENCH_NODE 0x{codec.BENCH_NODE:02X}",

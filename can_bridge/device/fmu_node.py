@@ -235,13 +235,15 @@ class FmuNode:
                     out[VR_INJ + 6 + i], out[VR_INJ + 9 + i] = 1, new
                     rec.append((a, "rogue", new * codec.TORQUE_UNIT, (i, new)))
                     continue
-                if self.fmu.get_int(f"drive_error{i + 1}"):   # in Fault: nothing happens
-                    continue
                 code = a.spec.param("code")
-                out[VR_INJ + i], out[VR_INJ + 3 + i] = code, int(kind == "fault_bit")
-                rec.append((a, kind, code, f"drive {i + 1}: Fault, code 0x{code:04X}"
-                            + ("" if kind == "emcy" else " (no EMCY)")))
-                break   # the drive is in Fault: the kinds after it do not act (FaultLayer._drive_hook)
+                if VR_INJ + i not in out:   # the first that fires: the one that can act
+                    out[VR_INJ + i], out[VR_INJ + 3 + i] = code, int(kind == "fault_bit")
+                    # recorded only if it acted (drive_injected): the drive may enter or leave
+                    # Fault in this very SYNC (an RPDO timeout, a fault reset) before it acts
+                    rec.append((a, kind, code, f"drive {i + 1}: Fault, code 0x{code:04X}"
+                                + ("" if kind == "emcy" else " (no EMCY)"), i))
+                if not self.fmu.get_int(f"drive_error{i + 1}"):
+                    break   # it faults the drive: the kinds after it do not act (FaultLayer._drive_hook)
         for j in range(3):
             for a in layer.encoder:
                 if j not in a.what or not a.fires(trial, step):
@@ -262,7 +264,13 @@ class FmuNode:
 
     def _record(self, rec: list) -> None:
         """After the SYNC: the records of _injections (a rogue drive's command from the FMU)."""
-        for a, action, value, detail in rec:
+        acted = None
+        for a, action, value, detail, *drive in rec:
+            if drive:
+                if acted is None:
+                    acted = self.fmu.get_int("drive_injected")
+                if not acted >> drive[0] & 1:
+                    continue
             if isinstance(detail, tuple):
                 i, new = detail
                 detail = f"drive {i + 1}: {new} per mille, commanded {self.fmu.get_int(f'drive_commanded{i + 1}')}"

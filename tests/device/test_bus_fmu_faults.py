@@ -97,3 +97,31 @@ def test_a_payload_change_over_the_network_fmu_is_the_change_over_plant_node(tmp
     (hot_py, inj_py), (hot_fmu, inj_fmu) = runs["python"], runs["fmu"]
     assert [t for t, *_ in inj_fmu] == list(range(6, 12)) and inj_fmu == inj_py
     assert np.array_equal(hot_fmu[0], hot_py[0]) and np.array_equal(hot_fmu[1], hot_py[1])
+
+
+def test_drive_injected_reports_whether_the_fault_input_acted_in_that_sync(fmu_path):
+    """The injection record over the FMU comes from drive_injected: the input acts only on a
+    drive not in Fault when its SYNC reaches it, which a fault reset in that SYNC changes."""
+    from can_bridge.device import lsbus
+    from can_bridge.device.bus_fmi import BusFMU
+    from can_bridge.device.cia402 import CW_FAULT_RESET
+
+    code, vr = 0x2310, bus_fmu.VR_INJ      # drive 1's EMCY code input
+    f = BusFMU(fmu_path)
+    try:
+        f.event(lsbus.transmit(codec.NMT_ID, bytes([codec.NMT_START, 0])))
+
+        def sync(k, rx=b""):
+            f.event(rx + lsbus.transmit(codec.SYNC_ID, bytes([k])), {vr: code})
+            return f.get_int("drive_injected"), f.get_int("drive_error1")
+
+        assert sync(1) == (0b001, code)        # acted: the drive was not in Fault
+        assert sync(2) == (0, code)            # in Fault already: nothing new
+        reset = lsbus.transmit(codec.DRIVE_RPDO_IDS[0], codec.encode_rpdo(CW_FAULT_RESET, 0))
+        assert sync(3, reset) == (0b001, code)   # reset in this SYNC, then the input acted again
+        f.set_ints({vr: 0})                    # no input: a reset (a rising edge) and no fault
+        f.event(lsbus.transmit(codec.DRIVE_RPDO_IDS[0], codec.encode_rpdo(0, 0)) + lsbus.transmit(codec.SYNC_ID, b"\x04"))
+        f.event(reset + lsbus.transmit(codec.SYNC_ID, b"\x05"))
+        assert (f.get_int("drive_injected"), f.get_int("drive_error1")) == (0, 0)
+    finally:
+        f.close()

@@ -93,6 +93,7 @@ struct Device {
     Emcy emcy[EMCY_MAX];
     int n_emcy;
     DeviceFaults inj;
+    int injected;                  /* bit i: drive i faulted by its fault input this SYNC */
     DeviceFrame *q;
     size_t q_head, q_len, q_cap;
 };
@@ -934,6 +935,7 @@ static void on_sync(Device *d, int counter) {
     uint32_t id[9];
 
     take_rpdos(d);
+    d->injected = 0;
     d->sync_armed = any_enabled(d);
     d->last_sync = d->now;
     for (i = 0; i < N_DRIVES; i++) {
@@ -964,6 +966,7 @@ static void on_sync(Device *d, int counter) {
         r->applied = r->commanded = cmd;
         if (d->inj.fault_code[i] && r->state != CIA402_FAULT) {   /* kinds.Emcy, FaultBit */
             fault_(d, i, (uint16_t)d->inj.fault_code[i], "injected", !d->inj.fault_silent[i]);
+            d->injected |= 1 << i;
             cmd = 0;
         } else if (d->inj.rogue_on[i]) {                           /* kinds.Rogue */
             cmd = d->inj.rogue[i];
@@ -1225,6 +1228,8 @@ int device_drive_error(const Device *d, int i) {
 }
 
 int device_drive_commanded(const Device *d, int i) { return d->drives[i].commanded; }
+
+int device_injected(const Device *d) { return d->injected; }
 
 double device_plant_time(const Device *d) { return 0.0 + (double)d->k * d->cfg.period; }
 

@@ -80,6 +80,9 @@ void device_set_faults(Device *d, const DeviceFaults *f);
 int device_drive_error(const Device *d, int i);
 /* Drive i: the torque it was sent at the last SYNC, after its own limits [per mille]. */
 int device_drive_commanded(const Device *d, int i);
+/* Bit i set: drive i went to Fault by its fault input at the last SYNC (it was not in Fault
+ * when the input acted; the harness records the injection from this). */
+int device_injected(const Device *d);
 /* The plant's time [s]: SYNC steps since the last reset times the period (bench 0x2004). */
 double device_plant_time(const Device *d);
 /* SYNCs since the last bench reset (0: the sample-only SYNC) and the last SYNC's counter. */

@@ -647,6 +647,7 @@ fmi3Status fmi3GetInt32(fmi3Instance instance, const fmi3ValueReference vrs[], s
             values[i] = running(S) ? device_drive_error(S->dev, (int)(vr - BUS_VR_DRIVE_ERROR)) : 0;
         else if (vr >= BUS_VR_DRIVE_CMD && vr < BUS_VR_DRIVE_CMD + 3)
             values[i] = running(S) ? device_drive_commanded(S->dev, (int)(vr - BUS_VR_DRIVE_CMD)) : 0;
+        else if (vr == BUS_VR_INJECTED) values[i] = running(S) ? device_injected(S->dev) : 0;
         else if (vr == BUS_VR_CAN_STATUS) values[i] = S->state;
         else if (vr == BUS_VR_TEC) values[i] = S->tec;
         else if (vr == BUS_VR_DROPPED) values[i] = S->dropped;
