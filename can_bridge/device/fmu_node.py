@@ -263,7 +263,8 @@ class FmuNode:
         return out, rec
 
     def _record(self, rec: list) -> None:
-        """After the SYNC: the records of _injections (a rogue drive's command from the FMU)."""
+        """After the SYNC: the records of _injections that acted (a drive fault: the FMU's
+        drive_injected; a rogue drive's command from the FMU)."""
         acted = None
         for a, action, value, detail, *drive in rec:
             if drive:
