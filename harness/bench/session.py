@@ -11,8 +11,15 @@ its log to a temporary folder; then `hil analyze` reads it in a child process. R
     policy in session    p50/p99 of the policy call alone, every step of the trials after the
                          first (HIL-OC's QP), against the same calls out of the session: the
                          last trial's policy rebuilt from the log (as `hil replay` does) and
-                         called on the states that trial measured, timed in this run
+                         called on the states that trial measured, timed in this run; and
+                         again with 1 MiB of memory written between two calls (cold caches)
     compute in session   p50/p99 of answer complete -> setpoints ready (judge, estimate, policy)
+    a step, split        per lockstep step of the trials' loops: the burst send (setpoints and
+                         SYNC onto the virtual bus; in the sender's thread the stand-in takes
+                         them, steps and puts its answer on the bus) and the rest, the
+                         controller's side (receive and judge the answer, estimate, policy,
+                         encode, bookkeeping, the receive tap); the rest against FMPy's whole
+                         step bounds the loop's ratio to FMPy were the stand-in and bus free
     log per trial        file size / trials
     analyze              wall time and peak memory (max RSS) of `hil analyze LOG`
 
@@ -30,6 +37,7 @@ No assertions: these machines are shared and noisy; ratios measured in one run h
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -71,18 +79,23 @@ def analyze_child(log: Path) -> dict:
     return {"s": wall, "peak_mb": usage.ru_maxrss / 1024}   # ru_maxrss: KiB on Linux
 
 
-def policy_alone(config, log, k: int, rounds: int = 3) -> dict:
+def policy_alone(config, log, k: int, rounds: int = 3, evict_kb: int = 0) -> dict:
     """The session's own policy of trial k out of the session: the method rebuilt from the
-    log (as `hil replay` does), its policy called on the states trial k measured."""
+    log (as `hil replay` does), its policy called on the states trial k measured; with
+    `evict_kb`, that much memory written between two calls (what a step's other work does
+    to the caches in a session), outside the timed call."""
 
     method, _ = rebuild(config, log, k)
     policy = method.next_policy()
     X = next(t for t in log.trials() if t["trial"] == k)["steps"]["x"]
     clock = time.perf_counter_ns
+    junk = np.zeros(evict_kb * 128) if evict_kb else None    # 128 float64 per KiB
     times = []
     for _ in range(rounds):
         for j in range(len(X) - 1):
             x = X[j]
+            if junk is not None:
+                junk[::8] += 1.0          # one write per 64-byte cache line
             t0 = clock()
             policy(j, x)
             times.append(clock() - t0)
@@ -131,16 +144,60 @@ def daqp_anchor(n: int = 3, calls: int = 3000, seed: int = 0) -> float:
     return float(np.median(times)) / 1e3
 
 
+@contextlib.contextmanager
+def step_split(acc: dict):
+    """Time the controller's burst sends and its trial loops (instrumentation of our own
+    Port.send_many and run_loop for this run; a send nested in a send, the stand-in's answer
+    in the sender's thread, counts in the outer one)."""
+    from can_bridge.master import controller_node
+    from can_bridge.wire.ports import Port
+
+    send_many, run_loop = Port.send_many, controller_node.run_loop
+    clock = time.perf_counter
+    depth = [0]
+
+    def timed_send(self, frames):
+        if depth[0]:
+            return send_many(self, frames)
+        depth[0] = 1
+        t = clock()
+        try:
+            return send_many(self, frames)
+        finally:
+            acc["send_s"] += clock() - t
+            depth[0] = 0
+
+    def timed_loop(node, policy, n, *args, **kwargs):
+        t, s0 = clock(), acc["send_s"]
+        try:
+            return run_loop(node, policy, n, *args, **kwargs)
+        finally:
+            if n >= 100:          # a trial's loop, not the homing or a probe
+                acc["loops"].append((clock() - t, acc["send_s"] - s0, n))
+
+    Port.send_many, controller_node.run_loop = timed_send, timed_loop
+    try:
+        yield acc
+    finally:
+        Port.send_many, controller_node.run_loop = send_many, run_loop
+
+
 def run(config, out_dir: Path, keep: bool = False) -> dict:
     t = time.perf_counter()
     aborted = ""
     path = out_dir / "bench-session.mcap"
+    acc: dict = {"send_s": 0.0, "loops": []}
     try:
-        result = Session(config, path, out=lambda *a: None, overwrite=True).run()
+        with step_split(acc):
+            result = Session(config, path, out=lambda *a: None, overwrite=True).run()
     except UserError as exc:      # an aborted session: its figures up to the abort
         aborted = str(exc)
         result = None
     wall = time.perf_counter() - t
+    loops = acc["loops"][1:] or acc["loops"]      # the first trial warms up
+    steps = sum(n for *_, n in loops) or 1
+    send_us = sum(s for _, s, _ in loops) / steps * 1e6
+    step_us = sum(w for w, _, _ in loops) / steps * 1e6
     log = open_log(path)
     trials = [t for t in log.trials() if t["summary"]]
     T = config.task.T
@@ -152,8 +209,10 @@ def run(config, out_dir: Path, keep: bool = False) -> dict:
         compute.append(st["compute_us"])
     size = path.stat().st_size
     an = analyze_child(path)
-    alone = (policy_alone(config, log, trials[-1]["trial"])
-             if len(trials) > 1 and not trials[-1]["summary"]["aborted"] else _pcts([]))
+    replayable = len(trials) > 1 and not trials[-1]["summary"]["aborted"]
+    alone = policy_alone(config, log, trials[-1]["trial"]) if replayable else _pcts([])
+    # the same with 1 MiB written between calls: more than this machine's L2 per core
+    cold = policy_alone(config, log, trials[-1]["trial"], evict_kb=1024) if replayable else _pcts([])
     pol = _pcts(np.concatenate(policy)) if policy else _pcts([])
     misses = [int(t["summary"].get("misses", 0)) for t in trials]
     from fmus.build import ensure_fmu
@@ -164,7 +223,10 @@ def run(config, out_dir: Path, keep: bool = False) -> dict:
     return {
         "machine": machine(),
         "fmpy_sim_s_per_wall_s": fmpy_rate, "daqp_solve_us": daqp_us,
+        "step_us": {"all": step_us, "burst_send": send_us, "controller": step_us - send_us,
+                    "fmpy": config.task.dt / fmpy_rate * 1e6},
         "ratios": {"session_vs_fmpy": len(trials) * T / wall / fmpy_rate, "loop_vs_fmpy": loop / fmpy_rate,
+                   "loop_bound_vs_fmpy": config.task.dt / fmpy_rate * 1e6 / (step_us - send_us),
                    "policy_vs_daqp": pol["p50"] / daqp_us, "sweep_pct_of_trial": sweep["p50"] / (T * 1e3) * 100},
         "trials": len(trials), "T_s": T, "session_wall_s": wall,
         "timing": str(config.wire.effective_timing), "bus": config.wire.bus,
@@ -177,6 +239,7 @@ def run(config, out_dir: Path, keep: bool = False) -> dict:
         "encode_per_trial_s": _pcts(result.encode_s),
         "policy_in_session_us": pol, "policy_alone_us": alone,
         "policy_ratio": pol["p50"] / alone["p50"] if alone["p50"] else float("nan"),
+        "policy_alone_cold_us": cold,
         "compute_in_session_us": _pcts(np.concatenate(compute)) if compute else _pcts([]),
         "log_mb_per_trial": size / 1e6 / max(len(trials), 1), "log_mb": size / 1e6,
         "analyze_s": an["s"], "analyze_peak_mb": an["peak_mb"],
@@ -200,14 +263,20 @@ def print_table(r: dict) -> None:
         ("encoding per trial", p(r["encode_per_trial_s"], "s", fmt=".3f")),
         ("policy in session", p(r["policy_in_session_us"], "us")),
         ("policy alone", p(r["policy_alone_us"], "us") + f"  (in session / alone: {r['policy_ratio']:.2f})"),
+        ("policy, cold caches", p(r["policy_alone_cold_us"], "us") + "  (alone, 1 MiB of memory written "
+                              "between two calls: the caches as a step's other work leaves them)"),
         ("compute in session", p(r["compute_in_session_us"], "us")),
+        ("a step, split", f"{r['step_us']['all']:.1f} us: burst send (the stand-in and the bus) "
+                          f"{r['step_us']['burst_send']:.1f} us, the controller's side {r['step_us']['controller']:.1f} us; "
+                          f"FMPy's whole step {r['step_us']['fmpy']:.1f} us"),
         ("log per trial", f"{r['log_mb_per_trial']:.2f} MB ({r['log_mb']:.1f} MB in all)"),
         ("analyze", f"{r['analyze_s']:.2f} s, peak {r['analyze_peak_mb']:.0f} MB"),
         ("machine", r["machine"]),
         ("anchors", f"FMPy simulate_fmu {r['fmpy_sim_s_per_wall_s']:.1f} sim s per wall s; "
                     f"daqp.solve (3 variables) p50 {r['daqp_solve_us']:.1f} us"),
         ("ratios", f"session / FMPy {q['session_vs_fmpy']:.3f}, one trial's loop / FMPy {q['loop_vs_fmpy']:.3f}, "
-                   f"policy / daqp {q['policy_vs_daqp']:.2f}, sweep {q['sweep_pct_of_trial']:.1f} % of a trial"),
+                   f"policy / daqp {q['policy_vs_daqp']:.2f}, sweep {q['sweep_pct_of_trial']:.1f} % of a trial; "
+                   f"a loop with a free stand-in and bus / FMPy at most {q['loop_bound_vs_fmpy']:.2f}"),
     ]
     w = max(len(k) for k, _ in rows)
     for k, v in rows:

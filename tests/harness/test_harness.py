@@ -223,6 +223,14 @@ def test_bench_session_reports_every_figure_from_one_run(tmp_path, capsys):
     assert 0 < r["encode_per_trial_s"]["p50"] < r["session_wall_s"]
     assert r["analyze_s"] > 0 and r["analyze_peak_mb"] > 10      # a Python process at least
     assert r["sim_s_per_wall_s"] == pytest.approx(2 * 0.2 / r["session_wall_s"])
+    # the step's split: the second trial's loop, within that trial's wall time, in two parts
+    assert r["policy_alone_cold_us"]["p50"] > 0
+    sp = r["step_us"]
+    assert 0 < sp["burst_send"] < sp["all"] and sp["controller"] == pytest.approx(sp["all"] - sp["burst_send"])
+    assert sp["all"] * 200 / 1e6 < walls[1]
+    from can_bridge.master import controller_node, sync_loop
+    from can_bridge.wire.ports import Port
+    assert controller_node.run_loop is sync_loop.run_loop and Port.send_many.__name__ == "send_many"
 
 
 def test_config_show_explain_says_what_every_field_is():
