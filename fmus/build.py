@@ -39,6 +39,7 @@ import uuid
 import xml.etree.ElementTree as ET
 import zipfile
 from pathlib import Path
+from typing import Callable, Optional
 
 import plants.params as params_module
 from plants.errors import UserError
@@ -328,32 +329,45 @@ def _compile(unzipdir: Path, cmake_dir: Path, log: Path) -> None:
 
 
 def _build(sources: Path, output: Path, work_dir: Path, digest: str) -> None:
+    token = "{" + str(uuid.UUID(hex=digest[:32])) + "}"
+    files = _source_files(sources)
+    assemble(output, work_dir, digest, files, generated={"arm_params.h": c_header(token)},
+             build_description=build_description_xml([p.name for p in files if p.suffix == ".c"]),
+             model_description=model_description_xml(token), model_identifier=MODEL_IDENTIFIER, what="FMU")
+
+
+def assemble(output: Path, work_dir: Path, digest: str, files: list[Path], *, generated: dict[str, str],
+             build_description: str, model_description: str, model_identifier: str, what: str,
+             members: dict[str, str] | None = None, check: Optional[Callable[[Path], list[str]]] = None) -> None:
+    """An FMU from C sources, for both FMUs: its folder staged in `work_dir` (the sources, the
+    generated headers, buildDescription.xml, modelDescription.xml, further `members` and the
+    inputs' hash), `check`ed, compiled with cmake, then packaged to `output`."""
     import fmpy
 
-    token = "{" + str(uuid.UUID(hex=digest[:32])) + "}"
     unzipdir, cmake_dir, log = work_dir / "fmu", work_dir / "cmake", work_dir / "build.log"
     for d in (unzipdir, cmake_dir):
         shutil.rmtree(d, ignore_errors=True)
         d.mkdir(parents=True)
     src_out = unzipdir / "sources"
     src_out.mkdir()
-    files = _source_files(sources)
     for p in files:
         shutil.copy2(p, src_out / p.name)
-    (src_out / "arm_params.h").write_text(c_header(token))
-    (src_out / "buildDescription.xml").write_text(
-        build_description_xml([p.name for p in files if p.suffix == ".c"]))
-    (unzipdir / "modelDescription.xml").write_text(model_description_xml(token))
-    hash_file = unzipdir / HASH_MEMBER
-    hash_file.parent.mkdir(parents=True)
-    hash_file.write_text(digest + "\n")
+    for name, text in generated.items():
+        (src_out / name).write_text(text)
+    (src_out / "buildDescription.xml").write_text(build_description)
+    (unzipdir / "modelDescription.xml").write_text(model_description)
+    for rel, text in {**(members or {}), HASH_MEMBER: digest + "\n"}.items():
+        (unzipdir / rel).parent.mkdir(parents=True, exist_ok=True)
+        (unzipdir / rel).write_text(text)
+    problems = check(unzipdir) if check is not None else []
+    if problems:
+        raise UserError(f"{what}: {problems[0]}" + (f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""))
 
     _compile(unzipdir, cmake_dir, log)
-    binary = unzipdir / "binaries" / fmpy.platform_tuple / (MODEL_IDENTIFIER + fmpy.sharedLibraryExtension)
+    binary = unzipdir / "binaries" / fmpy.platform_tuple / (model_identifier + fmpy.sharedLibraryExtension)
     if not binary.is_file():
-        raise UserError(f"FMU build produced no binary {binary} (full log: {log})")
-
-    package(unzipdir, output, work_dir, "FMU")
+        raise UserError(f"{what} build produced no binary {binary} (full log: {log})")
+    package(unzipdir, output, work_dir, what)
 
 
 def package(unzipdir: Path, output: Path, work_dir: Path, what: str) -> None:

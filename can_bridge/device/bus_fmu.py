@@ -28,7 +28,6 @@ follow fmus/build.py and reuse its functions.
 from __future__ import annotations
 
 import hashlib
-import shutil
 import time
 import uuid
 import xml.etree.ElementTree as ET
@@ -369,35 +368,13 @@ def inputs_hash(generated: dict[str, str] | None = None) -> str:
 
 
 def _build(output: Path, work_dir: Path, digest: str, generated: dict[str, str]) -> None:
-    import fmpy
-
     token = "{" + str(uuid.UUID(hex=digest[:32])) + "}"
-    unzipdir, cmake_dir, log = work_dir / "fmu", work_dir / "cmake", work_dir / "build.log"
-    for d in (unzipdir, cmake_dir):
-        shutil.rmtree(d, ignore_errors=True)
-        d.mkdir(parents=True)
-    src = unzipdir / "sources"
-    src.mkdir()
     files = _sources()
-    for p in files:
-        shutil.copy2(p, src / p.name)
-    (src / "arm_params.h").write_text(fb.c_header(token))
-    for name, text in generated.items():
-        (src / name).write_text(text)
-    (src / "buildDescription.xml").write_text(build_description_xml([p.name for p in files if p.suffix == ".c"]))
-    (unzipdir / "modelDescription.xml").write_text(model_description_xml(token))
-    for rel, text in ((TERMINALS, terminals_xml()), (MANIFEST, manifest_xml()), (fb.HASH_MEMBER, digest + "\n")):
-        (unzipdir / rel).parent.mkdir(parents=True, exist_ok=True)
-        (unzipdir / rel).write_text(text)
-    problems = check_extras(unzipdir)
-    if problems:
-        raise UserError(f"bus FMU: {problems[0]}" + (f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""))
-
-    fb._compile(unzipdir, cmake_dir, log)
-    binary = unzipdir / "binaries" / fmpy.platform_tuple / (MODEL_IDENTIFIER + fmpy.sharedLibraryExtension)
-    if not binary.is_file():
-        raise UserError(f"bus FMU build produced no binary {binary} (full log: {log})")
-    fb.package(unzipdir, output, work_dir, "bus FMU")
+    fb.assemble(output, work_dir, digest, files, generated={"arm_params.h": fb.c_header(token), **generated},
+                build_description=build_description_xml([p.name for p in files if p.suffix == ".c"]),
+                model_description=model_description_xml(token), model_identifier=MODEL_IDENTIFIER,
+                what="bus FMU", members={TERMINALS: terminals_xml(), MANIFEST: manifest_xml()},
+                check=check_extras)
 
 
 def build_bus_fmu_report(force: bool = False, *, output: Path | None = None,
