@@ -147,25 +147,30 @@ def daqp_anchor(n: int = 3, calls: int = 3000, seed: int = 0) -> float:
 @contextlib.contextmanager
 def step_split(acc: dict):
     """Time the controller's burst sends and its trial loops (instrumentation of our own
-    Port.send_many and run_loop for this run; a send nested in a send, the stand-in's answer
-    in the sender's thread, counts in the outer one)."""
+    ports' send_many and run_loop for this run; a send nested in a send, the stand-in's
+    answer in the sender's thread, counts in the outer one)."""
     from can_bridge.master import controller_node
-    from can_bridge.wire.ports import Port
+    from can_bridge.wire import ports
 
-    send_many, run_loop = Port.send_many, controller_node.run_loop
+    classes = [c for c in vars(ports).values()
+               if isinstance(c, type) and issubclass(c, ports.Port) and "send_many" in vars(c)]
+    originals = {c: c.send_many for c in classes}
+    run_loop = controller_node.run_loop
     clock = time.perf_counter
     depth = [0]
 
-    def timed_send(self, frames):
-        if depth[0]:
-            return send_many(self, frames)
-        depth[0] = 1
-        t = clock()
-        try:
-            return send_many(self, frames)
-        finally:
-            acc["send_s"] += clock() - t
-            depth[0] = 0
+    def timed(send_many):
+        def timed_send(self, frames):
+            if depth[0]:
+                return send_many(self, frames)
+            depth[0] = 1
+            t = clock()
+            try:
+                return send_many(self, frames)
+            finally:
+                acc["send_s"] += clock() - t
+                depth[0] = 0
+        return timed_send
 
     def timed_loop(node, policy, n, *args, **kwargs):
         t, s0 = clock(), acc["send_s"]
@@ -175,11 +180,15 @@ def step_split(acc: dict):
             if n >= 100:          # a trial's loop, not the homing or a probe
                 acc["loops"].append((clock() - t, acc["send_s"] - s0, n))
 
-    Port.send_many, controller_node.run_loop = timed_send, timed_loop
+    for c, f in originals.items():
+        c.send_many = timed(f)
+    controller_node.run_loop = timed_loop
     try:
         yield acc
     finally:
-        Port.send_many, controller_node.run_loop = send_many, run_loop
+        for c, f in originals.items():
+            c.send_many = f
+        controller_node.run_loop = run_loop
 
 
 def run(config, out_dir: Path, keep: bool = False) -> dict:

@@ -229,8 +229,9 @@ def test_bench_session_reports_every_figure_from_one_run(tmp_path, capsys):
     assert 0 < sp["burst_send"] < sp["all"] and sp["controller"] == pytest.approx(sp["all"] - sp["burst_send"])
     assert sp["all"] * 200 / 1e6 < walls[1]
     from can_bridge.master import controller_node, sync_loop
-    from can_bridge.wire.ports import Port
-    assert controller_node.run_loop is sync_loop.run_loop and Port.send_many.__name__ == "send_many"
+    from can_bridge.wire.ports import Port, VirtualPort
+    assert controller_node.run_loop is sync_loop.run_loop
+    assert Port.send_many.__name__ == VirtualPort.send_many.__name__ == "send_many"
 
 
 def test_config_show_explain_says_what_every_field_is():
