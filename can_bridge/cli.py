@@ -171,8 +171,8 @@ def cmd_plant(args) -> int:
             signal.signal(s, h)
         stats = node.snapshot_stats()
         node.close()
-    print(f"hil plant: stopped after {stats['sync']} SYNCs, {stats['rpdo']} setpoints, "
-          f"{stats.get('faults', '?')} faults", flush=True)
+    faults = f", {stats['faults']} faults" if "faults" in stats else ""   # the FMU does not count them
+    print(f"hil plant: stopped after {stats['sync']} SYNCs, {stats['rpdo']} setpoints{faults}", flush=True)
     return 0
 
 

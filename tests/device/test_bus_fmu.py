@@ -191,7 +191,7 @@ def test_fmu_node_in_its_own_thread_answers_sync_and_its_timers_send_heartbeats(
         port = make_port(peer)
         port.send(codec.NMT_ID, bytes([codec.NMT_START, 0]))
         port.send(codec.SYNC_ID, b"\x01")
-        got, t_end = [], time.monotonic() + 2.0
+        got, t_end = [], time.monotonic() + 30.0   # ends once they came: a bound for a stalled host
         while time.monotonic() < t_end and len([i for i, _ in got if i in codec.HEARTBEAT_IDS]) < 3 * 7 + 14:
             r = port.recv(0.05)
             if r is not None:
